@@ -1,0 +1,68 @@
+"""Estimate the noise covariances Q and R of linear Kalman filter models from data.
+
+The public API is re-exported here; the implementation lives in private
+modules. See the documentation for the theory and the conventions (time-first
+arrays, ``C[j] = E[e[k+j] e[k]^T]``, filter-form versus predictor-form gains).
+"""
+
+from __future__ import annotations
+
+from ._autocovariance import sample_autocovariance, theoretical_autocovariance
+from ._crlb import cramer_rao_bound
+from ._estimate import METHODS, estimate
+from ._innovations import SteadyStateGain, innovations, steady_state_gain
+from ._model import CovarianceStructure, LinearModel, NoiseStructure
+from ._result import IdentifiabilityReport, NoiseCovEstimate
+from ._simulate import simulate
+from .estimators.cm import (
+    default_burn_in,
+    default_n_lags,
+    estimate_cm,
+    estimate_cm_from_autocovariance,
+)
+from .exceptions import (
+    ConvergenceWarning,
+    CovarianceError,
+    DataError,
+    DimensionError,
+    IdentifiabilityError,
+    IndefiniteEstimateWarning,
+    ModelError,
+    NoiseCovError,
+    NoiseCovWarning,
+    UnstableFilterError,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "METHODS",
+    "ConvergenceWarning",
+    "CovarianceError",
+    "CovarianceStructure",
+    "DataError",
+    "DimensionError",
+    "IdentifiabilityError",
+    "IdentifiabilityReport",
+    "IndefiniteEstimateWarning",
+    "LinearModel",
+    "ModelError",
+    "NoiseCovError",
+    "NoiseCovEstimate",
+    "NoiseCovWarning",
+    "NoiseStructure",
+    "SteadyStateGain",
+    "UnstableFilterError",
+    "__version__",
+    "cramer_rao_bound",
+    "default_burn_in",
+    "default_n_lags",
+    "estimate",
+    "estimate_cm",
+    "estimate_cm_from_autocovariance",
+    "innovations",
+    "sample_autocovariance",
+    "simulate",
+    "steady_state_gain",
+    "theoretical_autocovariance",
+]

@@ -1,0 +1,178 @@
+"""Sample and theoretical autocovariances of innovation sequences.
+
+Convention: ``C[j] = E[e[k+j] e[k]^T]`` (the later sample on the left), so
+``C[-j] = C[j]^T``. Arrays are ``(n_lags, p, p)`` with lag 0 first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._innovations import check_filter_gain, closed_loop_matrix
+from ._linalg import FloatArray, SchurForm
+from ._model import LinearModel
+from ._validation import as_covariance, as_float_array
+from .exceptions import DataError, DimensionError
+
+
+def check_lags(n_lags: object, name: str = "n_lags") -> int:
+    """Validate a lag count (an integer >= 1)."""
+    if isinstance(n_lags, bool) or not isinstance(n_lags, (int, np.integer)) or int(n_lags) < 1:
+        raise DimensionError(f"{name} must be a positive integer (lags 0..{name}-1), got {n_lags!r}.")
+    return int(n_lags)
+
+
+def sample_autocovariance(
+    innovations: ArrayLike,
+    n_lags: int,
+    *,
+    burn_in: int = 0,
+) -> FloatArray:
+    """Sample autocovariances ``C_hat[j] = 1/(N_d - j) sum_k e[k+j] e[k]^T``.
+
+    The first ``burn_in`` innovations are dropped, leaving ``N_d`` samples;
+    no mean is removed (innovations are zero-mean by construction). The cost
+    is ``O(N_d p^2 n_lags)`` with one matrix product per lag.
+
+    Parameters
+    ----------
+    innovations : (N, p) or (n_runs, N, p) array_like
+    n_lags : int
+        Number of lags ``0 .. n_lags - 1``; at most ``N_d``.
+    burn_in : int, default 0
+        Innovations dropped at the start of each log.
+
+    Returns
+    -------
+    (n_lags, p, p) or (n_runs, n_lags, p, p) ndarray
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import sample_autocovariance
+    >>> sample_autocovariance(np.array([[1.0], [2.0], [3.0]]), 2)[:, 0, 0]
+    array([4.66666667, 4.        ])
+    """
+    e = as_float_array(innovations, "innovations")
+    if e.ndim == 1:
+        e = e[:, None]
+    if e.ndim not in (2, 3):
+        raise DimensionError(
+            f"innovations has shape {e.shape} but should be (n_samples, p) or (n_runs, n_samples, p)."
+        )
+    lags = check_lags(n_lags)
+    if isinstance(burn_in, bool) or not isinstance(burn_in, (int, np.integer)) or burn_in < 0:
+        raise DimensionError(f"burn_in must be a non-negative integer, got {burn_in!r}.")
+    kept = e[..., int(burn_in) :, :]
+    n_kept = kept.shape[-2]
+    if n_kept < lags:
+        raise DataError(
+            f"{n_kept} innovations remain after burn_in = {burn_in}, fewer than n_lags = {lags}; "
+            "use a longer log, fewer lags or a shorter burn-in."
+        )
+    if not np.all(np.isfinite(kept)):
+        raise DataError("innovations contain NaN or infinite values; missing samples are not supported yet.")
+    return lagged_products(kept, lags)
+
+
+def lagged_products(e: FloatArray, n_lags: int) -> FloatArray:
+    """Unchecked kernel of :func:`sample_autocovariance` (no burn-in)."""
+    n_kept = e.shape[-2]
+    lead = e.shape[:-2]
+    p = e.shape[-1]
+    out = np.empty((*lead, n_lags, p, p))
+    for j in range(n_lags):
+        later = e[..., j:, :]
+        earlier = e[..., : n_kept - j, :]
+        out[..., j, :, :] = np.swapaxes(later, -1, -2) @ earlier / (n_kept - j)
+    return out
+
+
+class AutocovarianceMap:
+    """The linear map ``(Q, R) -> (C[0], ..., C[n_lags-1])`` of a fixed-gain filter.
+
+    With ``Fbar = F - K_p H`` and ``P = Fbar P Fbar^T + G Q G^T + K_p R K_p^T``::
+
+        C[0] = H P H^T + R
+        C[j] = H Fbar^j P H^T - H Fbar^(j-1) K_p R,   j >= 1
+
+    One Schur form of ``Fbar`` serves every Stein solve, so mapping ``k``
+    matrices costs ``O(k n^3)`` and never forms an ``n^2 x n^2`` matrix.
+    """
+
+    def __init__(self, model: LinearModel, filter_gain: FloatArray, n_lags: int) -> None:
+        self.model = model
+        self.n_lags = n_lags
+        self.filter_gain = filter_gain
+        self.predictor_gain = model.F @ filter_gain
+        self.closed_loop = closed_loop_matrix(model, filter_gain)
+        self.schur = SchurForm(self.closed_loop)
+        n, p = model.n_states, model.n_outputs
+        # observability[j] = H Fbar^j, j = 0..n_lags-1
+        obs = np.empty((n_lags, p, n))
+        obs[0] = model.H
+        for j in range(1, n_lags):
+            obs[j] = obs[j - 1] @ self.closed_loop
+        self.observability = obs
+        self.direct = obs[: max(n_lags - 1, 0)] @ self.predictor_gain  # H Fbar^(j-1) K_p
+
+    def __call__(self, process: FloatArray, measurement: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Contributions of stacks of ``Q`` matrices ``(k1, g, g)`` and ``R`` matrices ``(k2, p, p)``.
+
+        Returns ``(k1, n_lags, p, p)`` and ``(k2, n_lags, p, p)`` arrays.
+        """
+        G, Kp, H = self.model.G, self.predictor_gain, self.model.H
+        k1 = process.shape[0]
+        sources = np.concatenate([G @ process @ G.T, Kp @ measurement @ Kp.T], axis=0)
+        P = self.schur.solve_stein(sources)  # (k1 + k2, n, n)
+        C = np.einsum("jan,knb->kjab", self.observability, P @ H.T)
+        C_Q, C_R = C[:k1], C[k1:]
+        C_R[:, 0] += measurement
+        if self.n_lags > 1:
+            C_R[:, 1:] -= np.einsum("jab,kbc->kjac", self.direct, measurement)
+        return C_Q, C_R
+
+
+def theoretical_autocovariance(
+    model: LinearModel,
+    Q: ArrayLike,
+    R: ArrayLike,
+    *,
+    filter_gain: ArrayLike,
+    n_lags: int,
+) -> FloatArray:
+    """Population autocovariances of the innovations of a fixed-gain filter.
+
+    Parameters
+    ----------
+    model : LinearModel
+    Q : (g, g) array_like
+        True process-noise covariance.
+    R : (p, p) array_like
+        True measurement-noise covariance.
+    filter_gain : (n, p) array_like
+        Filter-form gain ``L`` (``F - F L H`` stable); zeros give the K = 0
+        predictor (needs a stable ``F``).
+    n_lags : int
+        Number of lags ``0 .. n_lags - 1``.
+
+    Returns
+    -------
+    (n_lags, p, p) ndarray
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, theoretical_autocovariance
+    >>> C = theoretical_autocovariance(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0,
+    ...                                filter_gain=[[0.0]], n_lags=2)
+    >>> C[:, 0, 0]  # Q / (1 - 0.81) + R, then 0.9 Q / (1 - 0.81)
+    array([3.63157895, 2.36842105])
+    """
+    model.require_discrete("theoretical autocovariances")
+    L = check_filter_gain(model, filter_gain)
+    Q_arr = as_covariance(Q, "Q", model.n_noise)
+    R_arr = as_covariance(R, "R", model.n_outputs)
+    mapping = AutocovarianceMap(model, L, check_lags(n_lags))
+    C_Q, C_R = mapping(Q_arr[None], R_arr[None])
+    return np.asarray(C_Q[0] + C_R[0])

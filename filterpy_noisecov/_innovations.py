@@ -1,0 +1,231 @@
+"""Steady-state Kalman gains and fixed-gain innovation sequences.
+
+Gain forms (see the Theory docs): the *filter* gain ``L`` (filterpy's ``K``)
+updates ``x[k|k] = x[k|k-1] + L e[k]``; the *predictor* gain ``K_p = F L`` (what
+``control.dlqe`` returns) propagates ``x[k+1|k] = F x[k|k-1] + K_p e[k]``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike
+
+from ._linalg import FloatArray, SchurForm, right_multiply, spectral_radius
+from ._model import LinearModel
+from ._validation import as_covariance, as_float_array, as_matrix, as_time_series
+from .exceptions import DimensionError, ModelError, UnstableFilterError
+
+
+class SteadyStateGain(NamedTuple):
+    """Steady-state Kalman filter for given noise covariances.
+
+    Attributes
+    ----------
+    filter_gain : (n, p) array
+        ``L = P H^T S^-1`` (filterpy's ``K``).
+    predictor_gain : (n, p) array
+        ``K_p = F L`` (``control.dlqe``'s gain).
+    prior_covariance : (n, n) array
+        ``P = Cov(x[k] - x[k|k-1])``, the stabilising DARE solution.
+    posterior_covariance : (n, n) array
+        ``Cov(x[k] - x[k|k]) = (I - L H) P``.
+    innovation_covariance : (p, p) array
+        ``S = H P H^T + R``.
+    """
+
+    filter_gain: FloatArray
+    predictor_gain: FloatArray
+    prior_covariance: FloatArray
+    posterior_covariance: FloatArray
+    innovation_covariance: FloatArray
+
+
+def steady_state_gain(model: LinearModel, Q: ArrayLike, R: ArrayLike) -> SteadyStateGain:
+    """Steady-state Kalman gain of ``model`` for noise covariances ``(Q, R)``.
+
+    Solves the filter DARE ``P = F P F^T - F P H^T (H P H^T + R)^-1 H P F^T + G Q G^T``.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Discrete-time model.
+    Q : (g, g) array_like
+        Process-noise covariance (PSD) in the coordinates of ``model.G``.
+    R : (p, p) array_like
+        Measurement-noise covariance (positive definite).
+
+    Returns
+    -------
+    SteadyStateGain
+
+    Raises
+    ------
+    CovarianceError
+        ``Q`` not symmetric PSD or ``R`` not symmetric positive definite.
+    ModelError
+        No stabilising solution exists (e.g. an unstable mode that is not
+        detectable through ``H`` or not excited by ``G Q G^T``).
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, steady_state_gain
+    >>> gain = steady_state_gain(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0)
+    >>> round(float(gain.filter_gain[0, 0]), 4), round(float(gain.predictor_gain[0, 0]), 4)
+    (0.4037, 0.3634)
+    """
+    model.require_discrete("a steady-state Kalman gain")
+    Q_arr = as_covariance(Q, "Q", model.n_noise)
+    R_arr = as_covariance(R, "R", model.n_outputs, positive_definite=True)
+    F, H, G = model.F, model.H, model.G
+    try:
+        P = scipy.linalg.solve_discrete_are(F.T, H.T, G @ Q_arr @ G.T, R_arr)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ModelError(
+            f"no stabilising steady-state Kalman gain exists for these Q and R ({exc}); "
+            "check that every unstable mode of F is observable through H and excited by G Q G^T."
+        ) from exc
+    P = 0.5 * (P + P.T)
+    S = H @ P @ H.T + R_arr
+    S = 0.5 * (S + S.T)
+    L = np.linalg.solve(S, H @ P).T
+    posterior = (np.eye(model.n_states) - L @ H) @ P
+    return SteadyStateGain(L, F @ L, P, 0.5 * (posterior + posterior.T), S)
+
+
+def closed_loop_matrix(model: LinearModel, filter_gain: FloatArray) -> FloatArray:
+    """Prediction-error dynamics ``Fbar = F - K_p H = F (I - L H)``."""
+    return np.asarray(model.F @ (np.eye(model.n_states) - filter_gain @ model.H))
+
+
+def check_filter_gain(model: LinearModel, filter_gain: ArrayLike) -> FloatArray:
+    """Validate a filter-form gain's shape and the stability of ``F - K_p H``."""
+    L = as_matrix(filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True)
+    rho = spectral_radius(closed_loop_matrix(model, L))
+    if rho >= 1.0:
+        if not np.any(L):
+            raise UnstableFilterError(
+                f"the K = 0 predictor needs a stable F, but rho(F) = {rho:.6g} >= 1; "
+                "pass a stabilising filter_gain, or Q0 and R0 so the steady-state gain is used."
+            )
+        raise UnstableFilterError(
+            f"the innovation filter is unstable: rho(F - K_p H) = {rho:.6g} >= 1 with "
+            "K_p = F @ filter_gain; pass a stabilising filter-form gain (e.g. from "
+            "steady_state_gain(model, Q0, R0).filter_gain)."
+        )
+    return L
+
+
+def as_inputs(model: LinearModel, inputs: ArrayLike | None, measurements: FloatArray) -> FloatArray:
+    """Validate known inputs against the model and the measurement array's time axes."""
+    if model.n_inputs == 0:
+        if inputs is not None:
+            raise DimensionError(
+                "inputs were given but the model has no known inputs; build the LinearModel "
+                "with B (and D) to use them."
+            )
+        return np.zeros((*measurements.shape[:-1], 0))
+    if inputs is None:
+        raise DimensionError(
+            f"the model has {model.n_inputs} known input(s) (B/D) but inputs is None; pass "
+            f"inputs of shape ({measurements.shape[-2]}, {model.n_inputs}), time-first."
+        )
+    u = as_time_series(inputs, "inputs", model.n_inputs, channel_name="n_inputs")
+    if u.shape[-2] != measurements.shape[-2] or (
+        u.ndim == 3 and (measurements.ndim != 3 or u.shape[0] != measurements.shape[0])
+    ):
+        raise DimensionError(
+            f"inputs has shape {u.shape} but measurements has shape {measurements.shape}; "
+            "both need the same runs and samples: inputs (..., n_samples, n_inputs)."
+        )
+    return np.asarray(np.broadcast_to(u, (*measurements.shape[:-1], model.n_inputs)))
+
+
+def as_initial_state(model: LinearModel, x0: ArrayLike | None, lead: tuple[int, ...]) -> FloatArray:
+    """Initial state of shape ``(n,)`` or one per run ``(n_runs, n)``; default zeros."""
+    if x0 is None:
+        return np.zeros(model.n_states)
+    arr = as_float_array(x0, "x0")
+    if arr.ndim == 2 and arr.shape[1] == 1 and arr.shape[0] == model.n_states:
+        arr = arr[:, 0]  # a filterpy-style (n, 1) column
+    ok = arr.shape == (model.n_states,) or (len(lead) == 1 and arr.shape == (*lead, model.n_states))
+    if not ok:
+        want = f"({model.n_states},)" + (f" or ({lead[0]}, {model.n_states})" if lead else "")
+        raise DimensionError(f"x0 has shape {arr.shape} but should be {want}.")
+    if not np.all(np.isfinite(arr)):
+        raise DimensionError("x0 contains NaN or infinite values.")
+    return arr
+
+
+def innovations(
+    model: LinearModel,
+    measurements: ArrayLike,
+    *,
+    filter_gain: ArrayLike,
+    inputs: ArrayLike | None = None,
+    x0: ArrayLike | None = None,
+) -> FloatArray:
+    """Innovations ``e[k] = z[k] - H x[k|k-1] - D u[k]`` of a fixed-gain filter.
+
+    The filter runs ``x[k|k] = x[k|k-1] + L e[k]``,
+    ``x[k+1|k] = F x[k|k] + B u[k]`` from the prior ``x[0|-1] = x0``, i.e. the
+    first innovation is ``z[0] - H x0 - D u[0]`` (filterpy's
+    ``update_steadystate`` then ``predict_steadystate``). The whole log is
+    processed as one linear recursion (Schur form plus ``lfilter``), with no
+    Python loop over samples, and a leading batch axis runs many logs at once.
+
+    Parameters
+    ----------
+    model : LinearModel
+    measurements : (N, p) or (n_runs, N, p) array_like
+    filter_gain : (n, p) array_like
+        Filter-form gain ``L``; ``F - F L H`` must be stable.
+    inputs : (N, m) or (n_runs, N, m) array_like, optional
+        Known inputs; required when the model has ``B``/``D``.
+    x0 : (n,) or (n_runs, n) array_like, optional
+        Prior state estimate ``x[0|-1]``; zeros by default.
+
+    Returns
+    -------
+    ndarray
+        Innovations with the shape of ``measurements``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import LinearModel, innovations
+    >>> e = innovations(LinearModel([[0.9]], [[1.0]]), np.ones((3, 1)), filter_gain=[[0.5]])
+    >>> e[:, 0]
+    array([1.   , 0.55 , 0.3475])
+    """
+    model.require_discrete("the innovation filter")
+    z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
+    L = check_filter_gain(model, filter_gain)
+    u = as_inputs(model, inputs, z)
+    start = as_initial_state(model, x0, z.shape[:-2])
+    return fixed_gain_innovations(model, z, L, u, start)
+
+
+def fixed_gain_innovations(
+    model: LinearModel,
+    z: FloatArray,
+    filter_gain: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    schur: SchurForm | None = None,
+) -> FloatArray:
+    """Unchecked kernel of :func:`innovations` (arguments already validated)."""
+    Kp = model.F @ filter_gain
+    Fbar = model.F - Kp @ model.H
+    schur = SchurForm(Fbar) if schur is None else schur
+    drive = right_multiply(z, Kp.T)
+    if model.n_inputs:
+        drive = drive + right_multiply(u, (model.B - Kp @ model.D).T)
+    x_prior = schur.recursion(drive, x0)
+    e = z - right_multiply(x_prior, model.H.T)
+    if model.n_inputs:
+        e = e - right_multiply(u, model.D.T)
+    return np.asarray(e)
+

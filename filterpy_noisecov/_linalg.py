@@ -1,0 +1,161 @@
+"""Linear-algebra kernels shared by the estimators.
+
+The two workhorses both rest on one complex Schur form ``A = U T U^H``:
+
+* :class:`SchurForm.solve_stein` solves many Stein (discrete Lyapunov)
+  equations ``X = A X A^T + W`` at once, column by column on the triangular
+  factor: ``O(n^3)`` per right-hand side and never an ``n^2 x n^2`` matrix.
+* :class:`SchurForm.recursion` runs ``x[k+1] = A x[k] + d[k]`` over a whole log
+  (or a batch of logs) with one first-order ``scipy.signal.lfilter`` per state,
+  back-substituting the triangular coupling: no Python loop over samples.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+ComplexArray = NDArray[np.complex128]
+
+
+def symmetric_basis(size: int) -> tuple[FloatArray, tuple[tuple[int, int], ...]]:
+    """Basis ``E_(i,j) = e_i e_j^T + e_j e_i^T`` (``e_i e_i^T`` on the diagonal).
+
+    Returned in ``vech`` order (lower triangle, column by column) together with
+    the ``(row, column)`` index of each element, so ``X = sum vech(X)_k E_k``.
+    """
+    pairs = tuple((i, j) for j in range(size) for i in range(j, size))
+    basis = np.zeros((len(pairs), size, size))
+    for k, (i, j) in enumerate(pairs):
+        basis[k, i, j] = 1.0
+        basis[k, j, i] = 1.0
+    return basis, pairs
+
+
+def right_multiply(series: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``series @ matrix`` for a ``(..., N, k)`` time series as one 2-D matrix product.
+
+    numpy's stacked matmul loops over the leading axes with tiny products;
+    flattening them first is an order of magnitude faster for batched logs.
+    """
+    flat = series.reshape(-1, series.shape[-1]) @ matrix
+    return flat.reshape(*series.shape[:-1], matrix.shape[-1])
+
+
+def spectral_radius(matrix: FloatArray) -> float:
+    """Largest eigenvalue modulus of a square matrix (0 for an empty one)."""
+    if matrix.size == 0:
+        return 0.0
+    return float(np.max(np.abs(np.linalg.eigvals(matrix))))
+
+
+def project_psd(matrices: FloatArray) -> FloatArray:
+    """Nearest (Frobenius) PSD matrix of each symmetric matrix in a stack."""
+    sym = 0.5 * (matrices + np.swapaxes(matrices, -1, -2))
+    eigval, eigvec = np.linalg.eigh(sym)
+    clipped = (eigvec * np.maximum(eigval, 0.0)[..., None, :]) @ np.swapaxes(eigvec, -1, -2)
+    return np.asarray(0.5 * (clipped + np.swapaxes(clipped, -1, -2)), dtype=np.float64)
+
+
+def psd_factor(matrix: FloatArray) -> FloatArray:
+    """A factor ``S`` with ``S S^T = matrix`` for a PSD (possibly singular) matrix."""
+    eigval, eigvec = np.linalg.eigh(0.5 * (matrix + matrix.T))
+    return np.asarray(eigvec * np.sqrt(np.maximum(eigval, 0.0)), dtype=np.float64)
+
+
+def min_eigenvalues(matrices: FloatArray) -> FloatArray:
+    """Smallest eigenvalue of each symmetric matrix in a stack (``(...,)``)."""
+    sym = 0.5 * (matrices + np.swapaxes(matrices, -1, -2))
+    if sym.shape[-1] == 0:
+        return np.zeros(sym.shape[:-2])
+    return np.asarray(np.linalg.eigvalsh(sym)[..., 0], dtype=np.float64)
+
+
+class SchurForm:
+    """Complex Schur form ``A = U T U^H`` of a real square matrix, reused by many solves.
+
+    Parameters
+    ----------
+    matrix : (n, n) array
+        Real square matrix ``A``.
+    """
+
+    def __init__(self, matrix: FloatArray) -> None:
+        self.matrix = np.asarray(matrix, dtype=np.float64)
+        self.n = self.matrix.shape[0]
+        T, U = scipy.linalg.schur(self.matrix, output="real")
+        #: True when every eigenvalue is real, so all arithmetic stays real (faster).
+        self.is_real = bool(np.all(np.diag(T, -1) == 0.0)) if self.n > 1 else True
+        if not self.is_real:
+            T, U = scipy.linalg.rsf2csf(T, U)
+        dtype = np.float64 if self.is_real else np.complex128
+        self.T: ComplexArray = np.asarray(T, dtype=dtype)
+        self.U: ComplexArray = np.asarray(U, dtype=dtype)
+
+    @property
+    def eigenvalues(self) -> ComplexArray:
+        """Eigenvalues of ``A`` (the diagonal of ``T``)."""
+        return np.asarray(np.diag(self.T))
+
+    def solve_stein(self, rhs: FloatArray) -> FloatArray:
+        """Solve ``X = A X A^T + W`` for each ``W`` in a ``(m, n, n)`` stack.
+
+        Requires ``|lambda_i lambda_j| != 1`` for all eigenvalue pairs (true when
+        ``A`` is stable). With ``Y = U^H X U`` the equation becomes
+        ``Y - T Y T^H = U^H W U``; column ``j`` of ``Y`` then solves the
+        triangular system ``(I - conj(T_jj) T) y_j = w_j + T sum_{l>j} conj(T_jl) y_l``.
+        """
+        rhs = np.asarray(rhs, dtype=np.float64)
+        n = self.n
+        if n == 0:
+            return np.zeros_like(rhs)
+        U, T = self.U, self.T
+        W = U.conj().T @ rhs @ U  # (m, n, n)
+        Y = np.zeros_like(W)
+        eye = np.eye(n)
+        for j in range(n - 1, -1, -1):
+            col = W[:, :, j]
+            if j < n - 1:
+                coupling = Y[:, :, j + 1 :] @ T[j, j + 1 :].conj()  # (m, n)
+                col = col + coupling @ T.T
+            system = eye - np.conj(T[j, j]) * T
+            Y[:, :, j] = scipy.linalg.solve_triangular(system, col.T, lower=False).T
+        X = (U @ Y @ U.conj().T).real
+        return np.asarray(0.5 * (X + np.swapaxes(X, -1, -2)), dtype=np.float64)
+
+    def recursion(self, drive: FloatArray, initial: FloatArray) -> FloatArray:
+        """Run ``x[k+1] = A x[k] + d[k]`` from ``x[0] = initial``.
+
+        Parameters
+        ----------
+        drive : (..., N, n) array
+            Driving terms ``d[0], ..., d[N-1]`` (``d[N-1]`` is not used).
+        initial : (..., n) array
+            Initial states, broadcast against the leading axes of ``drive``.
+
+        Returns
+        -------
+        (..., N, n) array
+            The states ``x[0], ..., x[N-1]``.
+        """
+        drive = np.asarray(drive, dtype=np.float64)
+        n_samples = drive.shape[-2]
+        lead = drive.shape[:-2]
+        if self.n == 0 or n_samples == 0:
+            return np.zeros(drive.shape)
+        U, T = self.U, self.T
+        # Row-vector convention: y = U^H x  <=>  y^T = x^T conj(U).
+        d = right_multiply(drive, U.conj())
+        y0 = np.broadcast_to(np.asarray(initial, dtype=np.float64), (*lead, self.n)) @ U.conj()
+        Y = np.empty(d.shape, dtype=U.dtype)
+        for i in range(self.n - 1, -1, -1):
+            forcing = d[..., :, i]
+            if i < self.n - 1:
+                forcing = forcing + Y[..., :, i + 1 :] @ T[i, i + 1 :]
+            # y_i[k] = T_ii y_i[k-1] + forcing[k-1]; y_i[0] enters as the first impulse.
+            signal = np.concatenate([y0[..., i : i + 1], forcing[..., :-1]], axis=-1)
+            Y[..., :, i] = scipy.signal.lfilter([1.0], [1.0, -T[i, i]], signal, axis=-1)
+        return np.asarray(right_multiply(Y, U.T).real, dtype=np.float64)

@@ -1,0 +1,370 @@
+"""The linear model and the parametrisation (structure) of its noise covariances."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Union
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._linalg import FloatArray, symmetric_basis
+from ._validation import as_float_array, as_matrix, readonly
+from .exceptions import DimensionError, ModelError
+
+
+@dataclass(frozen=True, eq=False, init=False)
+class LinearModel:
+    r"""Immutable discrete-time linear state-space model.
+
+    .. math::
+
+        x_{k+1} = F x_k + B u_k + G w_k, \qquad w_k \sim (0, Q) \\
+        z_k = H x_k + D u_k + v_k, \qquad v_k \sim (0, R)
+
+    All arrays are copied and frozen (read-only), so a model can be shared
+    freely and the caller's arrays are never touched.
+
+    Parameters
+    ----------
+    F : (n, n) array_like
+        State transition matrix.
+    H : (p, n) array_like
+        Measurement matrix.
+    G : (n, g) array_like, optional
+        Noise input matrix; ``Q`` is the covariance of ``w`` in these
+        coordinates. Defaults to the identity (``g = n``). A thin ``G`` is how
+        a model says "Q has few free parameters".
+    B : (n, m) array_like, optional
+        Known-input matrix of the state equation.
+    D : (p, m) array_like, optional
+        Known-input feedthrough. If only one of ``B``/``D`` is given the other
+        is zero.
+    dt : float, optional
+        Sampling period. ``None`` (or ``True``) means discrete time with an
+        unspecified period; ``0`` means continuous time, which the estimators
+        refuse (discretise the model first).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import LinearModel
+    >>> model = LinearModel([[0.9]], [[1.0]])
+    >>> model.n_states, model.n_outputs, model.n_noise
+    (1, 1, 1)
+    >>> LinearModel(np.eye(2), [[1.0, 0.0, 0.0]])
+    Traceback (most recent call last):
+    ...
+    filterpy_noisecov.exceptions.DimensionError: H has shape (1, 3) but should be (any, 2).
+    """
+
+    F: FloatArray
+    H: FloatArray
+    G: FloatArray
+    B: FloatArray
+    D: FloatArray
+    dt: float | None
+
+    def __init__(
+        self,
+        F: ArrayLike,
+        H: ArrayLike,
+        *,
+        G: ArrayLike | None = None,
+        B: ArrayLike | None = None,
+        D: ArrayLike | None = None,
+        dt: float | bool | None = None,
+    ) -> None:
+        F_arr = as_float_array(F, "F")
+        if F_arr.ndim == 3:
+            raise ModelError(
+                f"F has shape {F_arr.shape}: time-varying models are not supported by the "
+                "correlation method; pass a constant (n, n) F."
+            )
+        F_arr = as_matrix(F_arr, "F", (None, None), allow_scalar=True)
+        n = F_arr.shape[0]
+        if F_arr.shape != (n, n):
+            raise DimensionError(f"F has shape {F_arr.shape} but should be square (n, n).")
+        H_arr = as_matrix(H, "H", (None, n), allow_scalar=n == 1)
+        p = H_arr.shape[0]
+        G_arr = np.eye(n) if G is None else as_matrix(G, "G", (n, None), allow_scalar=n == 1)
+        if B is None and D is None:
+            B_arr, D_arr = np.zeros((n, 0)), np.zeros((p, 0))
+        elif B is None:
+            D_arr = as_matrix(D, "D", (p, None))
+            B_arr = np.zeros((n, D_arr.shape[1]))
+        else:
+            B_arr = as_matrix(B, "B", (n, None), allow_scalar=n == 1)
+            m = B_arr.shape[1]
+            D_arr = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
+        object.__setattr__(self, "F", readonly(F_arr))
+        object.__setattr__(self, "H", readonly(H_arr))
+        object.__setattr__(self, "G", readonly(G_arr))
+        object.__setattr__(self, "B", readonly(B_arr))
+        object.__setattr__(self, "D", readonly(D_arr))
+        object.__setattr__(self, "dt", _check_dt(dt))
+
+    @property
+    def n_states(self) -> int:
+        """Number of states ``n``."""
+        return int(self.F.shape[0])
+
+    @property
+    def n_outputs(self) -> int:
+        """Number of measured outputs ``p``."""
+        return int(self.H.shape[0])
+
+    @property
+    def n_noise(self) -> int:
+        """Number of process-noise inputs ``g`` (columns of ``G``)."""
+        return int(self.G.shape[1])
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of known inputs ``m`` (columns of ``B`` and ``D``)."""
+        return int(self.B.shape[1])
+
+    @property
+    def is_continuous(self) -> bool:
+        """True when ``dt == 0`` (continuous time)."""
+        return self.dt == 0.0
+
+    def require_discrete(self, purpose: str) -> None:
+        """Raise :class:`ModelError` if the model is continuous-time."""
+        if self.is_continuous:
+            raise ModelError(
+                f"model.dt = 0 (continuous time) but {purpose} needs a discrete-time model; "
+                "discretise F, G and Q first (e.g. Van Loan's method) and pass dt > 0 or None."
+            )
+
+    def __repr__(self) -> str:
+        return (
+            f"LinearModel(n_states={self.n_states}, n_outputs={self.n_outputs}, "
+            f"n_noise={self.n_noise}, n_inputs={self.n_inputs}, dt={self.dt})"
+        )
+
+
+def _check_dt(dt: float | bool | None) -> float | None:
+    if dt is None or dt is True:
+        return None
+    if dt is False:
+        return 0.0
+    try:
+        value = float(dt)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"dt must be None, True, 0 or a positive float, got {dt!r}.") from exc
+    if not np.isfinite(value) or value < 0:
+        raise ModelError(f"dt must be None, True, 0 or a positive float, got {dt!r}.")
+    return value
+
+
+StructureSpec = Union[Literal["full", "diagonal"], ArrayLike, "CovarianceStructure"]
+
+
+@dataclass(frozen=True, eq=False)
+class CovarianceStructure:
+    """Affine parametrisation ``M(theta) = offset + sum_i theta_i basis[i]``.
+
+    Build one with :meth:`full`, :meth:`diagonal`, :meth:`known_entries` or
+    :meth:`from_basis`; :func:`NoiseStructure` does it from short specs.
+
+    Attributes
+    ----------
+    basis : (k, m, m) array
+        Symmetric, linearly independent basis matrices.
+    offset : (m, m) array
+        Known part of the matrix (zero unless entries are fixed).
+    names : tuple of str
+        One readable name per free parameter, e.g. ``"Q[1,0]"``.
+    kind : str
+        ``"full"``, ``"diagonal"``, ``"known entries"`` or ``"basis"``.
+    """
+
+    basis: FloatArray
+    offset: FloatArray
+    names: tuple[str, ...]
+    kind: str
+
+    @property
+    def size(self) -> int:
+        """Side ``m`` of the matrix."""
+        return int(self.offset.shape[0])
+
+    @property
+    def n_parameters(self) -> int:
+        """Number of free parameters ``k``."""
+        return int(self.basis.shape[0])
+
+    def matrix(self, theta: FloatArray) -> FloatArray:
+        """Evaluate ``M(theta)`` for ``theta`` of shape ``(..., k)``."""
+        theta = np.asarray(theta, dtype=np.float64)
+        return np.asarray(self.offset + np.tensordot(theta, self.basis, axes=(-1, 0)))
+
+    def parameters(self, matrix: FloatArray) -> FloatArray:
+        """Least-squares ``theta`` with ``M(theta)`` closest to ``matrix`` (``(..., m, m)``)."""
+        flat = self.basis.reshape(self.n_parameters, -1)
+        target = (np.asarray(matrix) - self.offset).reshape(*np.shape(matrix)[:-2], -1)
+        solution = np.linalg.lstsq(flat.T, np.moveaxis(target, -1, 0).reshape(flat.shape[1], -1), rcond=None)[0]
+        return np.asarray(np.moveaxis(solution.reshape(self.n_parameters, *np.shape(matrix)[:-2]), 0, -1))
+
+    @property
+    def psd_projection_keeps_structure(self) -> bool:
+        """True when projecting ``M(theta)`` onto the PSD cone stays inside the structure."""
+        return self.kind in ("full", "diagonal")
+
+    @classmethod
+    def full(cls, size: int, symbol: str) -> CovarianceStructure:
+        """Every entry of the symmetric matrix is free (``m(m+1)/2`` parameters)."""
+        basis, pairs = symmetric_basis(size)
+        names = tuple(f"{symbol}[{i},{j}]" for i, j in pairs)
+        return cls(readonly(basis), readonly(np.zeros((size, size))), names, "full")
+
+    @classmethod
+    def diagonal(cls, size: int, symbol: str) -> CovarianceStructure:
+        """Only the diagonal is free; off-diagonal entries are zero."""
+        basis = np.zeros((size, size, size))
+        basis[np.arange(size), np.arange(size), np.arange(size)] = 1.0
+        names = tuple(f"{symbol}[{i},{i}]" for i in range(size))
+        return cls(readonly(basis), readonly(np.zeros((size, size))), names, "diagonal")
+
+    @classmethod
+    def known_entries(cls, known: ArrayLike, symbol: str) -> CovarianceStructure:
+        """Entries given as numbers are fixed, NaN entries are free.
+
+        ``known`` must be symmetric, NaNs included.
+        """
+        arr = as_float_array(known, f"{symbol} structure")
+        if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+            raise DimensionError(
+                f"{symbol} structure has shape {arr.shape} but should be square (m, m) with NaN "
+                "marking the free entries."
+            )
+        free = np.isnan(arr)
+        if not np.array_equal(free, free.T) or not np.allclose(
+            np.where(free, 0, arr), np.where(free, 0, arr).T
+        ):
+            raise DimensionError(
+                f"{symbol} structure must be symmetric (NaN pattern included); "
+                f"mirror each known entry of {symbol} across the diagonal."
+            )
+        basis_all, pairs = symmetric_basis(arr.shape[0])
+        keep = [k for k, (i, j) in enumerate(pairs) if free[i, j]]
+        basis = basis_all[keep]
+        names = tuple(f"{symbol}[{pairs[k][0]},{pairs[k][1]}]" for k in keep)
+        offset = np.where(free, 0.0, arr)
+        return cls(readonly(basis), readonly(offset), names, "known entries")
+
+    @classmethod
+    def from_basis(
+        cls,
+        basis: ArrayLike,
+        symbol: str,
+        *,
+        offset: ArrayLike | None = None,
+    ) -> CovarianceStructure:
+        """``M = offset + sum_i theta_i basis[i]`` with user-given symmetric basis matrices."""
+        arr = as_float_array(basis, f"{symbol} basis")
+        if arr.ndim != 3 or arr.shape[1] != arr.shape[2]:
+            raise DimensionError(
+                f"{symbol} basis has shape {arr.shape} but should be (k, m, m): a stack of "
+                "k symmetric m x m matrices."
+            )
+        if not np.allclose(arr, np.swapaxes(arr, 1, 2)):
+            raise DimensionError(f"every {symbol} basis matrix must be symmetric.")
+        size = arr.shape[1]
+        flat = arr.reshape(arr.shape[0], -1)
+        if arr.shape[0] and np.linalg.matrix_rank(flat) < arr.shape[0]:
+            raise DimensionError(
+                f"the {arr.shape[0]} {symbol} basis matrices are linearly dependent; "
+                "remove the redundant ones."
+            )
+        off = np.zeros((size, size)) if offset is None else as_matrix(
+            offset, f"{symbol} offset", (size, size)
+        )
+        names = tuple(f"{symbol}:basis[{i}]" for i in range(arr.shape[0]))
+        return cls(readonly(arr), readonly(0.5 * (off + off.T)), names, "basis")
+
+
+def resolve_structure(spec: StructureSpec, size: int, symbol: str) -> CovarianceStructure:
+    """Turn a user spec (``"full"``, ``"diagonal"``, NaN-pattern, basis, object) into a structure."""
+    if isinstance(spec, CovarianceStructure):
+        if spec.size != size:
+            raise DimensionError(
+                f"{symbol} structure is for {spec.size} x {spec.size} matrices but "
+                f"{symbol} is {size} x {size}."
+            )
+        return spec
+    if isinstance(spec, str):
+        if spec == "full":
+            return CovarianceStructure.full(size, symbol)
+        if spec == "diagonal":
+            return CovarianceStructure.diagonal(size, symbol)
+        raise ModelError(
+            f"{symbol} structure {spec!r} is not known; use 'full', 'diagonal', a matrix with "
+            "NaN marking free entries, or a (k, m, m) stack of basis matrices."
+        )
+    arr = as_float_array(spec, f"{symbol} structure")
+    result = (
+        CovarianceStructure.from_basis(arr, symbol)
+        if arr.ndim == 3
+        else CovarianceStructure.known_entries(arr, symbol)
+    )
+    if result.size != size:
+        raise DimensionError(
+            f"{symbol} structure is for {result.size} x {result.size} matrices but "
+            f"{symbol} is {size} x {size}."
+        )
+    return result
+
+
+@dataclass(frozen=True, eq=False)
+class NoiseStructure:
+    """Which elements of ``Q`` and ``R`` are estimated.
+
+    Parameters
+    ----------
+    Q, R : spec
+        ``"full"`` (default), ``"diagonal"``, a square matrix with NaN marking
+        the free entries and numbers fixing the known ones, a ``(k, m, m)``
+        stack of symmetric basis matrices, or a :class:`CovarianceStructure`.
+        ``Q`` is in the noise coordinates of the model's ``G``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import NoiseStructure
+    >>> s = NoiseStructure(Q="diagonal", R=np.array([[np.nan, 0.0], [0.0, np.nan]]))
+    >>> s.resolve(n_noise=2, n_outputs=2).names
+    ('Q[0,0]', 'Q[1,1]', 'R[0,0]', 'R[1,1]')
+    """
+
+    Q: StructureSpec = "full"
+    R: StructureSpec = "full"
+
+    def resolve(self, n_noise: int, n_outputs: int) -> ResolvedStructure:
+        """Build the concrete parametrisation for a model's sizes."""
+        return ResolvedStructure(
+            resolve_structure(self.Q, n_noise, "Q"), resolve_structure(self.R, n_outputs, "R")
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ResolvedStructure:
+    """Concrete parametrisation ``theta = [theta_Q; theta_R]`` of ``(Q, R)``."""
+
+    Q: CovarianceStructure
+    R: CovarianceStructure
+    names: tuple[str, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "names", self.Q.names + self.R.names)
+
+    @property
+    def n_parameters(self) -> int:
+        """Total number of free parameters."""
+        return self.Q.n_parameters + self.R.n_parameters
+
+    def split(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Evaluate ``(Q(theta), R(theta))`` for ``theta`` of shape ``(..., k)``."""
+        k_q = self.Q.n_parameters
+        return self.Q.matrix(theta[..., :k_q]), self.R.matrix(theta[..., k_q:])

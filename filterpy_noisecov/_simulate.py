@@ -1,0 +1,136 @@
+"""Simulation of the linear model with Gaussian noise (tests, docs, benchmarks)."""
+
+from __future__ import annotations
+
+from typing import Literal, overload
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._innovations import as_initial_state, as_inputs
+from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply
+from ._model import LinearModel
+from ._validation import as_covariance
+from .exceptions import DimensionError
+
+
+@overload
+def simulate(
+    model: LinearModel,
+    Q: ArrayLike,
+    R: ArrayLike,
+    n_samples: int,
+    *,
+    inputs: ArrayLike | None = ...,
+    x0: ArrayLike | None = ...,
+    P0: ArrayLike | None = ...,
+    n_runs: int | None = ...,
+    rng: int | np.random.Generator | None = ...,
+    return_states: Literal[False] = ...,
+) -> FloatArray: ...
+
+
+@overload
+def simulate(
+    model: LinearModel,
+    Q: ArrayLike,
+    R: ArrayLike,
+    n_samples: int,
+    *,
+    inputs: ArrayLike | None = ...,
+    x0: ArrayLike | None = ...,
+    P0: ArrayLike | None = ...,
+    n_runs: int | None = ...,
+    rng: int | np.random.Generator | None = ...,
+    return_states: Literal[True],
+) -> tuple[FloatArray, FloatArray]: ...
+
+
+def simulate(
+    model: LinearModel,
+    Q: ArrayLike,
+    R: ArrayLike,
+    n_samples: int,
+    *,
+    inputs: ArrayLike | None = None,
+    x0: ArrayLike | None = None,
+    P0: ArrayLike | None = None,
+    n_runs: int | None = None,
+    rng: int | np.random.Generator | None = None,
+    return_states: bool = False,
+) -> FloatArray | tuple[FloatArray, FloatArray]:
+    """Simulate measurements ``z[0..N-1]`` of ``model`` driven by Gaussian noise.
+
+    ``x[0] ~ N(x0, P0)``, ``w[k] ~ N(0, Q)``, ``v[k] ~ N(0, R)``, independent.
+    The state recursion runs as one linear filter over the whole log (no
+    Python loop over samples) and is vectorised over runs.
+
+    Parameters
+    ----------
+    model : LinearModel
+    Q : (g, g) array_like
+        Process-noise covariance (PSD, may be singular).
+    R : (p, p) array_like
+        Measurement-noise covariance (PSD).
+    n_samples : int
+        Number of samples ``N`` per run.
+    inputs : (N, m) or (n_runs, N, m) array_like, optional
+        Known inputs; zero when omitted.
+    x0 : (n,) or (n_runs, n) array_like, optional
+        Mean of the initial state (zeros by default).
+    P0 : (n, n) array_like, optional
+        Covariance of the initial state (zero by default: ``x[0] = x0``).
+    n_runs : int, optional
+        Number of independent runs; adds a leading axis to the output.
+    rng : int or numpy.random.Generator, optional
+        Seed or generator; the only source of randomness.
+    return_states : bool, default False
+        Also return the states ``x[0..N-1]``.
+
+    Returns
+    -------
+    z : (N, p) or (n_runs, N, p) ndarray
+    x : (N, n) or (n_runs, N, n) ndarray
+        Only when ``return_states`` is true.
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, simulate
+    >>> z = simulate(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0, 401, x0=[20.0], n_runs=3, rng=1)
+    >>> z.shape
+    (3, 401, 1)
+    """
+    model.require_discrete("simulate")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise DimensionError(f"n_samples must be a positive integer, got {n_samples!r}.")
+    if n_runs is not None and (
+        isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1
+    ):
+        raise DimensionError(f"n_runs must be None or a positive integer, got {n_runs!r}.")
+    Q_arr = as_covariance(Q, "Q", model.n_noise)
+    R_arr = as_covariance(R, "R", model.n_outputs)
+    generator = np.random.default_rng(rng)
+    lead: tuple[int, ...] = () if n_runs is None else (int(n_runs),)
+    n, p = model.n_states, model.n_outputs
+    shape_z = np.zeros((*lead, int(n_samples), p))
+    if inputs is None:
+        u = np.zeros((*lead, int(n_samples), model.n_inputs))
+    else:
+        u = as_inputs(model, inputs, shape_z)
+    mean0 = as_initial_state(model, x0, lead)
+    start = np.broadcast_to(mean0, (*lead, n)).copy()
+    if P0 is not None:
+        P0_arr = as_covariance(P0, "P0", n)
+        start = start + generator.standard_normal((*lead, n)) @ psd_factor(P0_arr).T
+    noise_to_state = model.G @ psd_factor(Q_arr)
+    drive = right_multiply(generator.standard_normal((*lead, int(n_samples), model.n_noise)), noise_to_state.T)
+    v = right_multiply(generator.standard_normal((*lead, int(n_samples), p)), psd_factor(R_arr).T)
+    if model.n_inputs:
+        drive = drive + right_multiply(u, model.B.T)
+    states = SchurForm(model.F).recursion(drive, start)
+    z = right_multiply(states, model.H.T) + v
+    if model.n_inputs:
+        z = z + right_multiply(u, model.D.T)
+    if return_states:
+        return z, states
+    return z

@@ -1,0 +1,150 @@
+"""Argument checking done once, at the public boundary.
+
+Each helper returns a fresh float64 array (never a view of the caller's data)
+and raises an error whose message names the argument, the expected and the
+received value, and how to fix it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .exceptions import CovarianceError, DataError, DimensionError
+
+FloatArray = NDArray[np.float64]
+
+#: Relative tolerance used to decide that a matrix is symmetric.
+SYMMETRY_RTOL = 1e-9
+
+
+def as_float_array(value: ArrayLike, name: str) -> FloatArray:
+    """Copy ``value`` into a float64 array, refusing non-numeric input."""
+    if value is None:
+        raise DimensionError(f"{name} is None; expected a numeric array.")
+    try:
+        array = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(
+            f"{name} could not be converted to a float array ({exc}); "
+            "pass a numeric array (missing values such as None are not supported)."
+        ) from exc
+    return array
+
+
+def _shape_text(shape: Sequence[int | None]) -> str:
+    inner = ", ".join("any" if s is None else str(s) for s in shape)
+    return f"({inner},)" if len(shape) == 1 else f"({inner})"
+
+
+def as_matrix(
+    value: ArrayLike,
+    name: str,
+    shape: tuple[int | None, int | None],
+    *,
+    allow_scalar: bool = False,
+) -> FloatArray:
+    """Return ``value`` as a finite 2-D float array of the given shape.
+
+    ``None`` entries of ``shape`` accept any size. A scalar is accepted only
+    when ``allow_scalar`` is true and the expected shape is ``(1, 1)``.
+    """
+    array = as_float_array(value, name)
+    if array.ndim == 0 and allow_scalar and shape in ((1, 1), (None, None)):
+        array = array.reshape(1, 1)
+    if array.ndim != 2:
+        raise DimensionError(
+            f"{name} has {array.ndim} dimension(s) (shape {array.shape}) but should be a "
+            f"2-D array of shape {_shape_text(shape)}."
+        )
+    for axis, want in enumerate(shape):
+        if want is not None and array.shape[axis] != want:
+            raise DimensionError(
+                f"{name} has shape {array.shape} but should be {_shape_text(shape)}."
+            )
+    check_finite(array, name)
+    return array
+
+
+def check_finite(array: FloatArray, name: str) -> None:
+    """Raise :class:`DataError` if ``array`` holds NaN or infinite values."""
+    if not np.all(np.isfinite(array)):
+        bad = int(np.count_nonzero(~np.isfinite(array)))
+        raise DataError(f"{name} contains {bad} NaN or infinite value(s); all entries must be finite.")
+
+
+def as_covariance(
+    value: ArrayLike,
+    name: str,
+    size: int,
+    *,
+    positive_definite: bool = False,
+) -> FloatArray:
+    """Return a symmetric PSD (or PD) ``(size, size)`` matrix, symmetrised.
+
+    A scalar is accepted when ``size == 1``. Asymmetry beyond
+    :data:`SYMMETRY_RTOL` relative to the largest entry is an error, as is a
+    negative (or, with ``positive_definite``, non-positive) eigenvalue.
+    """
+    matrix = as_matrix(value, name, (size, size), allow_scalar=size == 1)
+    scale = float(np.max(np.abs(matrix))) if matrix.size else 0.0
+    asym = float(np.max(np.abs(matrix - matrix.T))) if matrix.size else 0.0
+    if asym > SYMMETRY_RTOL * max(scale, np.finfo(float).tiny):
+        raise CovarianceError(
+            f"{name} is not symmetric: max |{name} - {name}.T| = {asym:.3g} "
+            f"(largest entry {scale:.3g}); pass a symmetric matrix, e.g. ({name} + {name}.T) / 2."
+        )
+    matrix = 0.5 * (matrix + matrix.T)
+    min_eig = float(np.linalg.eigvalsh(matrix)[0]) if size else 0.0
+    tol = 1e-12 * max(scale, np.finfo(float).tiny)
+    if positive_definite and min_eig <= tol:
+        raise CovarianceError(
+            f"{name} must be positive definite but its smallest eigenvalue is {min_eig:.3g}; "
+            "pass a positive definite matrix (measurement noise cannot be exactly zero here)."
+        )
+    if min_eig < -tol:
+        raise CovarianceError(
+            f"{name} must be positive semidefinite but its smallest eigenvalue is {min_eig:.3g}; "
+            "pass a covariance matrix."
+        )
+    return matrix
+
+
+def as_time_series(
+    value: ArrayLike,
+    name: str,
+    n_channels: int,
+    *,
+    channel_name: str,
+) -> FloatArray:
+    """Return measurements/inputs as ``(n_samples, c)`` or ``(n_runs, n_samples, c)``.
+
+    A 1-D array is accepted as ``(n_samples, 1)`` only when ``n_channels == 1``.
+    Non-finite values are refused because missing samples are not supported.
+    """
+    array = as_float_array(value, name)
+    if array.ndim == 1 and n_channels == 1:
+        array = array[:, None]
+    if array.ndim not in (2, 3) or array.shape[-1] != n_channels:
+        raise DimensionError(
+            f"{name} has shape {array.shape} but should be (n_samples, {n_channels}) or "
+            f"(n_runs, n_samples, {n_channels}) with {n_channels} = {channel_name}; "
+            "data are time-first (transpose a (signals, time) array)."
+        )
+    if not np.all(np.isfinite(array)):
+        flat_time = np.nonzero(~np.all(np.isfinite(array), axis=-1).reshape(-1, array.shape[-2]))
+        first = int(flat_time[1].min())
+        raise DataError(
+            f"{name} contains {int(np.count_nonzero(~np.isfinite(array)))} NaN or infinite "
+            f"value(s) (first at sample {first}); missing samples are not supported yet: "
+            "estimate on a gap-free stretch of the log."
+        )
+    return array
+
+
+def readonly(array: FloatArray) -> FloatArray:
+    """Mark ``array`` read-only and return it (used for frozen outputs)."""
+    array.flags.writeable = False
+    return array

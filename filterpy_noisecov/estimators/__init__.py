@@ -1,0 +1,1 @@
+"""Estimator implementations; the public entry points are re-exported by the package."""
