@@ -66,16 +66,20 @@ class IdentifiabilityReport:
     rtol: float
 
     def describe_null_space(self, max_terms: int = 6) -> list[str]:
-        """Each invisible direction as a readable combination, e.g. ``'0.71*Q[0,0] - 0.71*Q[1,1]'``."""
+        """Each invisible direction as a readable combination, e.g. ``'0.71*Q[0,0] - 0.71*R[0,0]'``.
+
+        Moving the parameters along such a direction leaves every
+        autocovariance unchanged, so the data cannot fix that combination.
+        """
         lines = []
         for direction in self.null_space.T:
-            order = np.argsort(-np.abs(direction))
-            terms = [
-                f"{direction[i]:+.2g}*{self.parameter_names[i]}"
-                for i in order[:max_terms]
-                if abs(direction[i]) > 1e-3
-            ]
-            text = " ".join(terms).lstrip("+")
+            direction = direction * np.sign(direction[np.argmax(np.abs(direction))])
+            order = [i for i in np.argsort(-np.abs(direction), kind="stable") if abs(direction[i]) > 1e-3]
+            text = ""
+            for rank, i in enumerate(order[:max_terms]):
+                sign = "-" if direction[i] < 0 else "+"
+                size = f"{abs(direction[i]):.2g}*{self.parameter_names[i]}"
+                text += (f"-{size}" if sign == "-" else size) if rank == 0 else f" {sign} {size}"
             lines.append(text + (" ..." if len(order) > max_terms else ""))
         return lines
 

@@ -181,8 +181,8 @@ def _raise_unidentifiable(design: CMDesign, model: LinearModel, rank_rtol: float
     )
     raise IdentifiabilityError(
         f"Q and R are not identifiable with this structure: the design matrix has rank "
-        f"{report.rank} for {k} parameters, so the data cannot tell apart these "
-        f"combinations: {directions}.{counting} Fix: estimate fewer parameters with "
+        f"{report.rank} for {k} parameters: the autocovariances do not change along "
+        f"{directions}.{counting} Fix: estimate fewer parameters with "
         + ", or ".join(hints)
         + "."
     )

@@ -1,0 +1,1 @@
+"""Testing helpers for downstream projects (Hypothesis strategies live in ``strategies``)."""
