@@ -19,7 +19,9 @@ from .exceptions import DataError, DimensionError
 def check_lags(n_lags: object, name: str = "n_lags") -> int:
     """Validate a lag count (an integer >= 1)."""
     if isinstance(n_lags, bool) or not isinstance(n_lags, (int, np.integer)) or int(n_lags) < 1:
-        raise DimensionError(f"{name} must be a positive integer (lags 0..{name}-1), got {n_lags!r}.")
+        raise DimensionError(
+            f"{name} must be a positive integer (lags 0..{name}-1), got {n_lags!r}."
+        )
     return int(n_lags)
 
 
@@ -59,7 +61,8 @@ def sample_autocovariance(
         e = e[:, None]
     if e.ndim not in (2, 3):
         raise DimensionError(
-            f"innovations has shape {e.shape} but should be (n_samples, p) or (n_runs, n_samples, p)."
+            f"innovations has shape {e.shape} but should be (n_samples, p) or "
+            "(n_runs, n_samples, p)."
         )
     lags = check_lags(n_lags)
     if isinstance(burn_in, bool) or not isinstance(burn_in, (int, np.integer)) or burn_in < 0:
@@ -72,7 +75,9 @@ def sample_autocovariance(
             "use a longer log, fewer lags or a shorter burn-in."
         )
     if not np.all(np.isfinite(kept)):
-        raise DataError("innovations contain NaN or infinite values; missing samples are not supported yet.")
+        raise DataError(
+            "innovations contain NaN or infinite values; missing samples are not supported yet."
+        )
     return lagged_products(kept, lags)
 
 
@@ -117,8 +122,10 @@ class AutocovarianceMap:
         self.observability = obs
         self.direct = obs[: max(n_lags - 1, 0)] @ self.predictor_gain  # H Fbar^(j-1) K_p
 
-    def __call__(self, process: FloatArray, measurement: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Contributions of stacks of ``Q`` matrices ``(k1, g, g)`` and ``R`` matrices ``(k2, p, p)``.
+    def __call__(
+        self, process: FloatArray, measurement: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Contributions of a ``(k1, g, g)`` stack of ``Q``s and a ``(k2, p, p)`` stack of ``R``s.
 
         Returns ``(k1, n_lags, p, p)`` and ``(k2, n_lags, p, p)`` arrays.
         """

@@ -1,4 +1,4 @@
-"""Cramér–Rao bound of (Q, R) from stationary data (Whittle approximation)."""
+"""Cramér-Rao bound of (Q, R) from stationary data (Whittle approximation)."""
 
 from __future__ import annotations
 
@@ -45,12 +45,13 @@ def cramer_rao_bound(
     *,
     structure: NoiseStructure | None = None,
 ) -> CramerRaoBound:
-    r"""Whittle approximation of the Cramér–Rao bound for ``n_samples`` stationary samples.
+    r"""Whittle approximation of the Cramér-Rao bound for ``n_samples`` stationary samples.
 
     With the output spectrum
     :math:`\Phi(\omega) = H (e^{i\omega} I - F)^{-1} G Q G^T (e^{i\omega} I - F)^{-H} H^T + R`,
     the Fisher information is
-    :math:`I_{ij} = \tfrac12 \sum_k \operatorname{tr}(\Phi^{-1} \partial_i \Phi\, \Phi^{-1} \partial_j \Phi)`
+    :math:`I_{ij} = \tfrac12 \sum_k \operatorname{tr}(\Phi^{-1} \partial_i \Phi
+    \Phi^{-1} \partial_j \Phi)`
     over the Fourier frequencies :math:`\omega_k = 2\pi k / N` (a uniform grid of
     at most 8192 points, rescaled, for longer logs). Needs a stable ``F``.
 
@@ -70,9 +71,9 @@ def cramer_rao_bound(
     >>> [round(float(v), 4) for v in bound.variances]
     [0.0088, 0.0134]
     """
-    model.require_discrete("the Cramér–Rao bound")
+    model.require_discrete("the Cramér-Rao bound")
     if spectral_radius(model.F) >= 1.0:
-        raise ModelError("the Whittle Cramér–Rao bound needs a stable F (stationary data).")
+        raise ModelError("the Whittle Cramér-Rao bound needs a stable F (stationary data).")
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise DimensionError(f"n_samples must be a positive integer, got {n_samples!r}.")
     Q_arr = as_covariance(Q, "Q", model.n_noise)

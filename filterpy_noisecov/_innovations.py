@@ -73,8 +73,11 @@ def steady_state_gain(model: LinearModel, Q: ArrayLike, R: ArrayLike) -> SteadyS
     --------
     >>> from filterpy_noisecov import LinearModel, steady_state_gain
     >>> gain = steady_state_gain(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0)
+    >>> P = float(gain.prior_covariance[0, 0])
+    >>> bool(abs(P - (0.81 * P - 0.81 * P**2 / (P + 1) + 0.5)) < 1e-12)  # the scalar DARE
+    True
     >>> round(float(gain.filter_gain[0, 0]), 4), round(float(gain.predictor_gain[0, 0]), 4)
-    (0.4037, 0.3634)
+    (0.4678, 0.421)
     """
     model.require_discrete("a steady-state Kalman gain")
     Q_arr = as_covariance(Q, "Q", model.n_noise)
@@ -228,4 +231,3 @@ def fixed_gain_innovations(
     if model.n_inputs:
         e = e - right_multiply(u, model.D.T)
     return np.asarray(e)
-

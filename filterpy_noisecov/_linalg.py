@@ -42,7 +42,7 @@ def right_multiply(series: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     flattening them first is an order of magnitude faster for batched logs.
     """
     flat = series.reshape(-1, series.shape[-1]) @ matrix
-    return flat.reshape(*series.shape[:-1], matrix.shape[-1])
+    return np.asarray(flat.reshape(*series.shape[:-1], matrix.shape[-1]))
 
 
 def spectral_radius(matrix: FloatArray) -> float:

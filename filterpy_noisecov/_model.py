@@ -88,10 +88,8 @@ class LinearModel:
         H_arr = as_matrix(H, "H", (None, n), allow_scalar=n == 1)
         p = H_arr.shape[0]
         G_arr = np.eye(n) if G is None else as_matrix(G, "G", (n, None), allow_scalar=n == 1)
-        if B is None and D is None:
-            B_arr, D_arr = np.zeros((n, 0)), np.zeros((p, 0))
-        elif B is None:
-            D_arr = as_matrix(D, "D", (p, None))
+        if B is None:
+            D_arr = np.zeros((p, 0)) if D is None else as_matrix(D, "D", (p, None))
             B_arr = np.zeros((n, D_arr.shape[1]))
         else:
             B_arr = as_matrix(B, "B", (n, None), allow_scalar=n == 1)
@@ -204,8 +202,12 @@ class CovarianceStructure:
         """Least-squares ``theta`` with ``M(theta)`` closest to ``matrix`` (``(..., m, m)``)."""
         flat = self.basis.reshape(self.n_parameters, -1)
         target = (np.asarray(matrix) - self.offset).reshape(*np.shape(matrix)[:-2], -1)
-        solution = np.linalg.lstsq(flat.T, np.moveaxis(target, -1, 0).reshape(flat.shape[1], -1), rcond=None)[0]
-        return np.asarray(np.moveaxis(solution.reshape(self.n_parameters, *np.shape(matrix)[:-2]), 0, -1))
+        solution = np.linalg.lstsq(
+            flat.T, np.moveaxis(target, -1, 0).reshape(flat.shape[1], -1), rcond=None
+        )[0]
+        return np.asarray(
+            np.moveaxis(solution.reshape(self.n_parameters, *np.shape(matrix)[:-2]), 0, -1)
+        )
 
     @property
     def psd_projection_keeps_structure(self) -> bool:
@@ -278,15 +280,17 @@ class CovarianceStructure:
                 f"the {arr.shape[0]} {symbol} basis matrices are linearly dependent; "
                 "remove the redundant ones."
             )
-        off = np.zeros((size, size)) if offset is None else as_matrix(
-            offset, f"{symbol} offset", (size, size)
+        off = (
+            np.zeros((size, size))
+            if offset is None
+            else as_matrix(offset, f"{symbol} offset", (size, size))
         )
         names = tuple(f"{symbol}:basis[{i}]" for i in range(arr.shape[0]))
         return cls(readonly(arr), readonly(0.5 * (off + off.T)), names, "basis")
 
 
 def resolve_structure(spec: StructureSpec, size: int, symbol: str) -> CovarianceStructure:
-    """Turn a user spec (``"full"``, ``"diagonal"``, NaN-pattern, basis, object) into a structure."""
+    """Turn a user spec ("full", "diagonal", NaN pattern, basis, object) into a structure."""
     if isinstance(spec, CovarianceStructure):
         if spec.size != size:
             raise DimensionError(

@@ -89,8 +89,8 @@ def psd_constrained_lstsq(
     U = np.zeros_like(Z)
     data_scale = np.maximum(np.linalg.norm(Z, axis=1), np.linalg.norm(offset) + 1e-300)
     converged = np.zeros(n_runs, dtype=bool)
-    iteration = 0
-    for iteration in range(1, max_iter + 1):
+    iterations = 0
+    for iterations in range(1, max_iter + 1):  # noqa: B007 - the count is returned
         rhs_phi = lin + rho[:, None] * ((Z - U - offset) @ L)
         phi = ((rhs_phi @ W) / (1.0 + rho[:, None] * lam)) @ W.T
         Lphi = phi @ L.T + offset
@@ -99,8 +99,12 @@ def psd_constrained_lstsq(
         U = U + Lphi - Z
         primal = np.linalg.norm(Lphi - Z, axis=1)
         dual = rho * np.linalg.norm((Z - Z_old) @ L, axis=1)
-        eps_primal = rtol * np.maximum(np.maximum(np.linalg.norm(Lphi, axis=1), np.linalg.norm(Z, axis=1)), data_scale)
-        eps_dual = rtol * np.maximum(np.linalg.norm(rho[:, None] * (U @ L), axis=1), np.linalg.norm(lin, axis=1))
+        eps_primal = rtol * np.maximum(
+            np.maximum(np.linalg.norm(Lphi, axis=1), np.linalg.norm(Z, axis=1)), data_scale
+        )
+        eps_dual = rtol * np.maximum(
+            np.linalg.norm(rho[:, None] * (U @ L), axis=1), np.linalg.norm(lin, axis=1)
+        )
         converged = (primal <= eps_primal) & (dual <= eps_dual)
         if np.all(converged):
             break
@@ -109,4 +113,4 @@ def psd_constrained_lstsq(
         shrink = dual > 10.0 * primal
         rho = np.where(grow, 2.0 * rho, np.where(shrink, 0.5 * rho, rho))
         U = np.where(grow[:, None], 0.5 * U, np.where(shrink[:, None], 2.0 * U, U))
-    return ConstrainedSolution(phi / scale_cols, converged, iteration)
+    return ConstrainedSolution(phi / scale_cols, converged, iterations)

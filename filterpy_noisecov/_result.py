@@ -74,7 +74,9 @@ class IdentifiabilityReport:
         lines = []
         for direction in self.null_space.T:
             direction = direction * np.sign(direction[np.argmax(np.abs(direction))])
-            order = [i for i in np.argsort(-np.abs(direction), kind="stable") if abs(direction[i]) > 1e-3]
+            order = [
+                i for i in np.argsort(-np.abs(direction), kind="stable") if abs(direction[i]) > 1e-3
+            ]
             text = ""
             for rank, i in enumerate(order[:max_terms]):
                 sign = "-" if direction[i] < 0 else "+"
@@ -85,18 +87,20 @@ class IdentifiabilityReport:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dictionary."""
-        return _jsonable(
-            {
-                "identifiable": self.identifiable,
-                "rank": self.rank,
-                "n_parameters": self.n_parameters,
-                "condition_number": self.condition_number,
-                "singular_values": self.singular_values,
-                "parameter_names": list(self.parameter_names),
-                "null_space": self.describe_null_space(),
-                "rtol": self.rtol,
-            }
-        )  # type: ignore[no-any-return]
+        return dict(
+            _jsonable(
+                {
+                    "identifiable": self.identifiable,
+                    "rank": self.rank,
+                    "n_parameters": self.n_parameters,
+                    "condition_number": self.condition_number,
+                    "singular_values": self.singular_values,
+                    "parameter_names": list(self.parameter_names),
+                    "null_space": self.describe_null_space(),
+                    "rtol": self.rtol,
+                }
+            )
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,8 +214,9 @@ class NoiseCovEstimate:
         theta = np.atleast_2d(self.theta)
         if self.batched:
             lines.append(f"  runs: {theta.shape[0]}; parameter mean (std) across runs:")
+            spread = theta.std(axis=0, ddof=1) if theta.shape[0] > 1 else np.zeros(theta.shape[1])
             for i, name in enumerate(self.parameter_names):
-                lines.append(f"    {name:>12s} = {theta[:, i].mean():.6g} ({theta[:, i].std(ddof=1) if theta.shape[0] > 1 else 0.0:.3g})")
+                lines.append(f"    {name:>12s} = {theta[:, i].mean():.6g} ({spread[i]:.3g})")
         else:
             for i, name in enumerate(self.parameter_names):
                 lines.append(f"    {name:>12s} = {theta[0, i]:.6g}")
@@ -255,4 +260,4 @@ class NoiseCovEstimate:
             "fitted_autocovariance": self.fitted_autocovariance,
             "identifiability": self.identifiability.to_dict(),
         }
-        return _jsonable(data)  # type: ignore[no-any-return]
+        return dict(_jsonable(data))

@@ -123,12 +123,14 @@ def simulate(
         P0_arr = as_covariance(P0, "P0", n)
         start = start + generator.standard_normal((*lead, n)) @ psd_factor(P0_arr).T
     noise_to_state = model.G @ psd_factor(Q_arr)
-    drive = right_multiply(generator.standard_normal((*lead, int(n_samples), model.n_noise)), noise_to_state.T)
+    drive = right_multiply(
+        generator.standard_normal((*lead, int(n_samples), model.n_noise)), noise_to_state.T
+    )
     v = right_multiply(generator.standard_normal((*lead, int(n_samples), p)), psd_factor(R_arr).T)
     if model.n_inputs:
         drive = drive + right_multiply(u, model.B.T)
     states = SchurForm(model.F).recursion(drive, start)
-    z = right_multiply(states, model.H.T) + v
+    z: FloatArray = right_multiply(states, model.H.T) + v
     if model.n_inputs:
         z = z + right_multiply(u, model.D.T)
     if return_states:

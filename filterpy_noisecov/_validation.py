@@ -72,7 +72,9 @@ def check_finite(array: FloatArray, name: str) -> None:
     """Raise :class:`DataError` if ``array`` holds NaN or infinite values."""
     if not np.all(np.isfinite(array)):
         bad = int(np.count_nonzero(~np.isfinite(array)))
-        raise DataError(f"{name} contains {bad} NaN or infinite value(s); all entries must be finite.")
+        raise DataError(
+            f"{name} contains {bad} NaN or infinite value(s); all entries must be finite."
+        )
 
 
 def as_covariance(
@@ -109,7 +111,7 @@ def as_covariance(
             f"{name} must be positive semidefinite but its smallest eigenvalue is {min_eig:.3g}; "
             "pass a covariance matrix."
         )
-    return matrix
+    return np.asarray(matrix, dtype=np.float64)
 
 
 def as_time_series(

@@ -48,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--runs", type=_positive_int, default=10_000, help="Monte Carlo runs (10000)")
     demo.add_argument("--seed", type=int, default=2009, help="random seed (2009)")
-    demo.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE ('-' = stdout)")
+    demo.add_argument(
+        "--json", metavar="FILE", help="write the results as JSON to FILE ('-' = stdout)"
+    )
     return parser
 
 

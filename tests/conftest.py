@@ -38,4 +38,3 @@ def two_state():
     Q = np.array([[0.4, 0.1], [0.1, 0.3]])
     R = np.array([[0.5, 0.2], [0.2, 0.8]])
     return LinearModel(F, H), Q, R
-

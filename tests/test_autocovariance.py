@@ -28,7 +28,9 @@ def test_sample_autocovariance_definition():
 
 
 def test_sample_autocovariance_errors():
-    with pytest.raises(DataError, match="5 innovations remain after burn_in = 5, fewer than n_lags = 6"):
+    with pytest.raises(
+        DataError, match="5 innovations remain after burn_in = 5, fewer than n_lags = 6"
+    ):
         sample_autocovariance(np.ones((10, 1)), 6, burn_in=5)
     with pytest.raises(DimensionError, match="n_lags must be a positive integer"):
         sample_autocovariance(np.ones((10, 1)), 0)

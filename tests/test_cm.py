@@ -69,7 +69,9 @@ def test_stein_design_equals_kronecker_build(problem):
 def test_exact_recovery_from_population_autocovariances(problem):
     model = problem.model
     lags = default_n_lags(model)
-    C = theoretical_autocovariance(model, problem.Q, problem.R, filter_gain=problem.filter_gain, n_lags=lags)
+    C = theoretical_autocovariance(
+        model, problem.Q, problem.R, filter_gain=problem.filter_gain, n_lags=lags
+    )
     resolved = problem.structure.resolve(model.n_noise, model.n_outputs)
     # Independent truth: full column rank of the Kronecker design with many lags.
     reference = kronecker_design(model, problem.filter_gain, 3 * model.n_states + 2, resolved)
@@ -79,7 +81,9 @@ def test_exact_recovery_from_population_autocovariances(problem):
     if not truly_identifiable:
         event("not identifiable")
         with pytest.raises(IdentifiabilityError, match="not identifiable"):
-            estimate_cm_from_autocovariance(model, C, filter_gain=problem.filter_gain, structure=problem.structure)
+            estimate_cm_from_autocovariance(
+                model, C, filter_gain=problem.filter_gain, structure=problem.structure
+            )
         return
     report = cm_design(model, problem.filter_gain, lags, resolved).identifiability
     assert report.identifiable
@@ -98,7 +102,11 @@ def test_rank_test_names_the_invisible_direction():
     # F = 0: z[k] = w[k-1] + v[k] is white with variance Q + R, so only Q + R is seen.
     model = LinearModel([[0.0]], [[1.0]])
     C = theoretical_autocovariance(model, 0.5, 1.0, filter_gain=[[0.0]], n_lags=3)
-    with pytest.raises(IdentifiabilityError, match=r"rank 1 for 2 parameters: the autocovariances do not change along 0.71\*Q\[0,0\] - 0.71\*R\[0,0\]"):
+    with pytest.raises(
+        IdentifiabilityError,
+        match=r"rank 1 for 2 parameters: the autocovariances do not change along "
+        r"0.71\*Q\[0,0\] - 0.71\*R\[0,0\]",
+    ):
         estimate_cm_from_autocovariance(model, C, filter_gain=[[0.0]])
 
 
@@ -107,16 +115,24 @@ def test_full_q_with_one_output_is_rejected_with_advice():
     z = simulate(model, np.eye(2), [[1.0]], 500, rng=0)
     with pytest.raises(IdentifiabilityError, match=r"rank 3 for 4 parameters.*diagonal Q"):
         estimate_cm(model, z, filter_gain=np.zeros((2, 1)))
-    est = estimate_cm(model, z, filter_gain=np.zeros((2, 1)), structure=NoiseStructure(Q="diagonal"))
+    est = estimate_cm(
+        model, z, filter_gain=np.zeros((2, 1)), structure=NoiseStructure(Q="diagonal")
+    )
     assert est.identifiability.identifiable and est.Q.shape == (2, 2)
 
 
 def test_too_few_lags_are_reported_as_fixable():
     # Three states, one output: lags 0..1 cannot separate a diagonal Q; lags 0..3 can.
     model = LinearModel(np.diag([0.9, 0.5, -0.3]) + np.diag([0.2, 0.2], 1), [[1.0, 0.0, 0.0]])
-    C = theoretical_autocovariance(model, np.diag([0.3, 0.2, 0.1]), [[1.0]], filter_gain=np.zeros((3, 1)), n_lags=2)
-    with pytest.raises(IdentifiabilityError, match=r"more lags \(n_lags=4 makes this structure identifiable\)"):
-        estimate_cm_from_autocovariance(model, C, filter_gain=np.zeros((3, 1)), structure=NoiseStructure(Q="diagonal"))
+    C = theoretical_autocovariance(
+        model, np.diag([0.3, 0.2, 0.1]), [[1.0]], filter_gain=np.zeros((3, 1)), n_lags=2
+    )
+    with pytest.raises(
+        IdentifiabilityError, match=r"more lags \(n_lags=4 makes this structure identifiable\)"
+    ):
+        estimate_cm_from_autocovariance(
+            model, C, filter_gain=np.zeros((3, 1)), structure=NoiseStructure(Q="diagonal")
+        )
 
 
 def test_known_entries_and_basis_structures_recover_truth(two_state):
@@ -130,7 +146,9 @@ def test_known_entries_and_basis_structures_recover_truth(two_state):
     basis = np.array([[[1.0, 0.25], [0.25, 0.0]], [[0.0, 0.0], [0.0, 1.0]]])  # Q = a*B0 + b*B1
     Q_b = 0.4 * basis[0] + 0.3 * basis[1]
     C_b = theoretical_autocovariance(model, Q_b, R, filter_gain=L, n_lags=3)
-    est_b = estimate_cm_from_autocovariance(model, C_b, filter_gain=L, structure=NoiseStructure(Q=basis))
+    est_b = estimate_cm_from_autocovariance(
+        model, C_b, filter_gain=L, structure=NoiseStructure(Q=basis)
+    )
     assert np.allclose(est_b.theta[:2], [0.4, 0.3], rtol=1e-10)
 
 
@@ -250,10 +268,12 @@ def test_psd_solution_is_optimal_for_full_structures(indefinite_problem):
             return float(np.sum((design.matrix @ theta - b) ** 2))
 
         # Clipped unconstrained answer: feasible, never better.
-        clipped = np.concatenate([
-            resolved.Q.parameters(project_psd(est.Q_unconstrained[r])),
-            resolved.R.parameters(project_psd(est.R_unconstrained[r])),
-        ])
+        clipped = np.concatenate(
+            [
+                resolved.Q.parameters(project_psd(est.Q_unconstrained[r])),
+                resolved.R.parameters(project_psd(est.R_unconstrained[r])),
+            ]
+        )
         assert objective(est.theta[r]) <= objective(clipped) * (1 + 1e-9)
 
         # Independent optimum: Cholesky-factor parametrisation (PSD by construction).
@@ -280,7 +300,9 @@ def test_psd_equals_unconstrained_when_feasible(seed_logs):
 
 def test_unconstrained_indefinite_warns(indefinite_problem):
     model, z = indefinite_problem
-    with pytest.warns(IndefiniteEstimateWarning, match=r"indefinite in \d+ of 200 run\(s\).*constraint='psd'"):
+    with pytest.warns(
+        IndefiniteEstimateWarning, match=r"indefinite in \d+ of 200 run\(s\).*constraint='psd'"
+    ):
         est = estimate(model, z, filter_gain=np.zeros((2, 2)), constraint="none")
     assert np.any(est.min_eigenvalues[:, 0] < 0)
 
@@ -332,12 +354,32 @@ def test_estimation_is_deterministic(two_state):
         ({"filter_gain": [[0.2]], "Q0": 1.0, "R0": 1.0}, ModelError, "not both"),
         ({"filter_gain": [[1.5]]}, UnstableFilterError, r"rho\(F - K_p H\) = 0.45|unstable"),
         ({"filter_gain": [[2.5]]}, UnstableFilterError, r"rho\(F - K_p H\) = 1.35 >= 1"),
-        ({"Q0": [[1.0, 0.0], [0.0, 1.0]], "R0": 1.0}, DimensionError, r"Q has shape \(2, 2\) but should be \(1, 1\)"),
+        (
+            {"Q0": [[1.0, 0.0], [0.0, 1.0]], "R0": 1.0},
+            DimensionError,
+            r"Q has shape \(2, 2\) but should be \(1, 1\)",
+        ),
         ({"Q0": -1.0, "R0": 1.0}, ValueError, "Q must be positive semidefinite"),
-        ({"filter_gain": [[0.2]], "n_lags": 300}, DataError, "too few samples for the lags: 401 samples"),
-        ({"filter_gain": [[0.2]], "n_lags": 0}, DimensionError, "n_lags must be a positive integer"),
-        ({"filter_gain": [[0.2]], "burn_in": -3}, DimensionError, "burn_in must be a non-negative integer"),
-        ({"filter_gain": [[0.2]], "constraint": "clip"}, ModelError, "constraint must be 'psd' or 'none'"),
+        (
+            {"filter_gain": [[0.2]], "n_lags": 300},
+            DataError,
+            "too few samples for the lags: 401 samples",
+        ),
+        (
+            {"filter_gain": [[0.2]], "n_lags": 0},
+            DimensionError,
+            "n_lags must be a positive integer",
+        ),
+        (
+            {"filter_gain": [[0.2]], "burn_in": -3},
+            DimensionError,
+            "burn_in must be a non-negative integer",
+        ),
+        (
+            {"filter_gain": [[0.2]], "constraint": "clip"},
+            ModelError,
+            "constraint must be 'psd' or 'none'",
+        ),
         ({"filter_gain": [[0.2]], "rank_rtol": 2.0}, ModelError, r"rank_rtol must be in \(0, 1\)"),
         ({"filter_gain": [[0.2]], "method": "magic"}, ModelError, "method must be one of"),
     ],
@@ -354,7 +396,9 @@ def test_estimate_errors(seed_model, kwargs, error, message):
 
 def test_k0_on_unstable_f_is_refused():
     model = LinearModel([[1.02]], [[1.0]])
-    with pytest.raises(UnstableFilterError, match=r"the K = 0 predictor needs a stable F, but rho\(F\) = 1.02"):
+    with pytest.raises(
+        UnstableFilterError, match=r"the K = 0 predictor needs a stable F, but rho\(F\) = 1.02"
+    ):
         estimate(model, np.ones((100, 1)), filter_gain=[[0.0]])
     # a stabilising gain works on the same unstable model
     z = simulate(model, 0.5, 1.0, 2000, rng=1)
@@ -365,13 +409,17 @@ def test_k0_on_unstable_f_is_refused():
 def test_nan_measurements_are_refused(seed_model):
     z = simulate(seed_model, 0.5, 1.0, 100, rng=0)
     z[17] = np.nan
-    with pytest.raises(DataError, match="first at sample 17.*missing samples are not supported yet"):
+    with pytest.raises(
+        DataError, match=r"first at sample 17.*missing samples are not supported yet"
+    ):
         estimate(seed_model, z, filter_gain=[[0.2]])
 
 
 def test_continuous_time_is_refused():
     model = LinearModel([[-1.0]], [[1.0]], dt=0.0)
-    with pytest.raises(ModelError, match=r"continuous time.*correlation method needs a discrete-time model"):
+    with pytest.raises(
+        ModelError, match=r"continuous time.*correlation method needs a discrete-time model"
+    ):
         estimate(model, np.ones((100, 1)), filter_gain=[[0.1]])
 
 

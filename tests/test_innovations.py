@@ -37,7 +37,9 @@ def test_steady_state_gain_matches_scipy_and_control(problem):
     S = model.H @ P @ model.H.T + problem.R
     assert np.allclose(gain.filter_gain, P @ model.H.T @ np.linalg.inv(S), rtol=1e-8, atol=1e-10)
     assert np.allclose(gain.innovation_covariance, S)
-    assert np.allclose(gain.posterior_covariance, P - gain.filter_gain @ S @ gain.filter_gain.T, atol=1e-10)
+    assert np.allclose(
+        gain.posterior_covariance, P - gain.filter_gain @ S @ gain.filter_gain.T, atol=1e-10
+    )
 
 
 def _filterpy_innovations(model, z, L, u, x0):
@@ -119,24 +121,53 @@ def test_innovations_do_not_touch_inputs():
 @pytest.mark.parametrize(
     ("call", "error", "message"),
     [
-        (lambda m: innovations(m, np.ones((10, 2)), filter_gain=[[0.1]]), DimensionError,
-         r"measurements has shape \(10, 2\) but should be \(n_samples, 1\)"),
-        (lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[0.1, 0.2]]), DimensionError,
-         r"filter_gain has shape \(1, 2\) but should be \(1, 1\)"),
-        (lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[-2.0]]), UnstableFilterError,
-         r"rho\(F - K_p H\) = 2.7 >= 1"),
-        (lambda m: innovations(m, [[1.0], [np.nan]], filter_gain=[[0.1]]), DataError,
-         "first at sample 1.*missing samples are not supported yet"),
-        (lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[0.1]], x0=[1.0, 2.0]),
-         DimensionError, r"x0 has shape \(2,\) but should be \(1,\)"),
-        (lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[0.1]], inputs=np.ones((10, 1))),
-         DimensionError, "the model has no known inputs"),
-        (lambda m: steady_state_gain(m, [[-1.0]], [[1.0]]), CovarianceError,
-         "Q must be positive semidefinite but its smallest eigenvalue is -1"),
-        (lambda m: steady_state_gain(m, [[1.0]], [[0.0]]), CovarianceError,
-         "R must be positive definite"),
-        (lambda m: steady_state_gain(m, [[1.0, 0.0]], [[1.0]]), DimensionError,
-         r"Q has shape \(1, 2\) but should be \(1, 1\)"),
+        (
+            lambda m: innovations(m, np.ones((10, 2)), filter_gain=[[0.1]]),
+            DimensionError,
+            r"measurements has shape \(10, 2\) but should be \(n_samples, 1\)",
+        ),
+        (
+            lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[0.1, 0.2]]),
+            DimensionError,
+            r"filter_gain has shape \(1, 2\) but should be \(1, 1\)",
+        ),
+        (
+            lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[-2.0]]),
+            UnstableFilterError,
+            r"rho\(F - K_p H\) = 2.7 >= 1",
+        ),
+        (
+            lambda m: innovations(m, [[1.0], [np.nan]], filter_gain=[[0.1]]),
+            DataError,
+            "first at sample 1.*missing samples are not supported yet",
+        ),
+        (
+            lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[0.1]], x0=[1.0, 2.0]),
+            DimensionError,
+            r"x0 has shape \(2,\) but should be \(1,\)",
+        ),
+        (
+            lambda m: innovations(
+                m, np.ones((10, 1)), filter_gain=[[0.1]], inputs=np.ones((10, 1))
+            ),
+            DimensionError,
+            "the model has no known inputs",
+        ),
+        (
+            lambda m: steady_state_gain(m, [[-1.0]], [[1.0]]),
+            CovarianceError,
+            "Q must be positive semidefinite but its smallest eigenvalue is -1",
+        ),
+        (
+            lambda m: steady_state_gain(m, [[1.0]], [[0.0]]),
+            CovarianceError,
+            "R must be positive definite",
+        ),
+        (
+            lambda m: steady_state_gain(m, [[1.0, 0.0]], [[1.0]]),
+            DimensionError,
+            r"Q has shape \(1, 2\) but should be \(1, 1\)",
+        ),
     ],
 )
 def test_innovation_errors(seed_model, call, error, message):

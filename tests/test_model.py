@@ -34,7 +34,10 @@ def test_model_defaults():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"F": np.ones((2, 3)), "H": np.ones((1, 3))}, r"F has shape \(2, 3\) but should be square"),
+        (
+            {"F": np.ones((2, 3)), "H": np.ones((1, 3))},
+            r"F has shape \(2, 3\) but should be square",
+        ),
         ({"F": np.eye(2), "H": np.ones((1, 3))}, r"H has shape \(1, 3\) but should be \(any, 2\)"),
         ({"F": np.eye(2), "H": np.ones((1, 2)), "G": np.ones((3, 1))}, r"G has shape \(3, 1\)"),
         ({"F": np.eye(2), "H": np.ones((1, 2)), "B": np.ones((1, 1))}, r"B has shape \(1, 1\)"),

@@ -169,7 +169,9 @@ def _raise_unidentifiable(design: CMDesign, model: LinearModel, rank_rtol: float
     ]
     full_lags = n + 1
     if design.n_lags < full_lags:
-        more = cm_design(model, design.filter_gain, full_lags, design.structure, rank_rtol=rank_rtol)
+        more = cm_design(
+            model, design.filter_gain, full_lags, design.structure, rank_rtol=rank_rtol
+        )
         if more.identifiability.identifiable:
             hints.insert(0, f"more lags (n_lags={full_lags} makes this structure identifiable)")
     bound = n * p + p * (p + 1) // 2
@@ -182,9 +184,7 @@ def _raise_unidentifiable(design: CMDesign, model: LinearModel, rank_rtol: float
     raise IdentifiabilityError(
         f"Q and R are not identifiable with this structure: the design matrix has rank "
         f"{report.rank} for {k} parameters: the autocovariances do not change along "
-        f"{directions}.{counting} Fix: estimate fewer parameters with "
-        + ", or ".join(hints)
-        + "."
+        f"{directions}.{counting} Fix: estimate fewer parameters with " + ", or ".join(hints) + "."
     )
 
 
@@ -493,7 +493,7 @@ def solve_cm(
     fitted = (theta @ A.T).reshape(C.shape) + design.offset
     active = indefinite if constraint == "psd" else np.zeros(n_runs, dtype=bool)
 
-    def pick(array: FloatArray) -> FloatArray:
+    def pick(array: np.ndarray[Any, np.dtype[Any]]) -> np.ndarray[Any, np.dtype[Any]]:
         return array[0] if single else array
 
     return NoiseCovEstimate(

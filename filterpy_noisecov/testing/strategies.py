@@ -93,9 +93,9 @@ def observability_margin(F: FloatArray, H: FloatArray) -> float:
     blocks = [H]
     for _ in range(n - 1):
         blocks.append(blocks[-1] @ F)
-    O = np.vstack(blocks)
-    O = O / np.maximum(np.linalg.norm(O, axis=1, keepdims=True), 1e-300)
-    return float(np.linalg.svd(O, compute_uv=False)[-1]) if n else 1.0
+    obs = np.vstack(blocks)
+    obs = obs / np.maximum(np.linalg.norm(obs, axis=1, keepdims=True), 1e-300)
+    return float(np.linalg.svd(obs, compute_uv=False)[-1]) if n else 1.0
 
 
 @st.composite
@@ -174,7 +174,9 @@ def problems(
     model = LinearModel(F, H, G=G)
     Q = build_covariance(rng, g)
     R = build_covariance(rng, p)
-    structure = NoiseStructure(Q=draw(st.sampled_from(structures)), R=draw(st.sampled_from(structures)))
+    structure = NoiseStructure(
+        Q=draw(st.sampled_from(structures)), R=draw(st.sampled_from(structures))
+    )
     if structure.Q == "diagonal":
         Q = np.diag(np.diag(Q))
     if structure.R == "diagonal":
