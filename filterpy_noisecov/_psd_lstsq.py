@@ -70,7 +70,7 @@ def psd_constrained_lstsq(
     L[g * g :, k_q:] = structure.R.basis.reshape(k - k_q, -1).T
     L = L / scale_cols
     offset = np.concatenate([structure.Q.offset.ravel(), structure.R.offset.ravel()])
-    op_norm = float(np.linalg.norm(L, 2)) or 1.0
+    op_norm = float(np.sqrt(np.linalg.eigvalsh(L.T @ L)[-1])) or 1.0  # ||L||_2, k x k work
     L, offset = L / op_norm, offset / op_norm
     # M(rho) = Ra^T Ra + rho L^T L = Ra^T V (I + rho diag(lam)) V^T Ra; W = Ra^-1 V.
     Ra_inv = scipy.linalg.solve_triangular(Ra, np.eye(k))

@@ -117,7 +117,8 @@ def identifiability_report(
     norms = np.linalg.norm(matrix, axis=0)
     scale = np.where(norms > 0, norms, 1.0)
     scaled = np.where(norms > 0, matrix / scale, 0.0)
-    _, sing, vt = np.linalg.svd(scaled, full_matrices=True)
+    # Thin SVD unless there are fewer equations than parameters (then vt must be k x k).
+    _, sing, vt = np.linalg.svd(scaled, full_matrices=matrix.shape[0] < k)
     sing_full = np.zeros(k)
     sing_full[: sing.size] = sing
     top = sing_full.max() if k else 0.0
