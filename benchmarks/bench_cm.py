@@ -95,6 +95,20 @@ def loop_innovations(model: LinearModel, z: np.ndarray, L: np.ndarray) -> np.nda
     return out
 
 
+def filterpy_innovations(model: LinearModel, z: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Baseline: a filterpy KalmanFilter run with the fixed gain (update_steadystate)."""
+    from filterpy.kalman import KalmanFilter
+
+    kf = KalmanFilter(dim_x=model.n_states, dim_z=model.n_outputs)
+    kf.F, kf.H, kf.K = model.F.copy(), model.H.copy(), L.copy()
+    out = np.empty_like(z)
+    for k in range(z.shape[0]):
+        kf.update_steadystate(z[k])
+        out[k] = kf.y[:, 0]
+        kf.predict_steadystate()
+    return out
+
+
 def four_state_model() -> tuple[LinearModel, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(4)
     F = build_stable_matrix(rng, 4, 0.95)
@@ -131,6 +145,10 @@ def long_log(n_samples: int, repeats: int, loop: bool) -> dict[str, Any]:
         out["loop_innovations_seconds"] = loop_seconds
         out["loop_over_vectorised"] = loop_seconds / inn_seconds
         out["max_abs_difference_vs_loop"] = float(np.abs(slow - fast).max())
+        fp_seconds, fp = best_time(lambda: filterpy_innovations(model, z, L), 1)
+        out["filterpy_innovations_seconds"] = fp_seconds
+        out["filterpy_over_vectorised"] = fp_seconds / inn_seconds
+        out["max_abs_difference_vs_filterpy"] = float(np.abs(fp - fast).max())
     return out
 
 
@@ -154,7 +172,12 @@ def scaling(sizes: tuple[int, ...], n_samples: int, repeats: int) -> list[dict[s
         L = steady_state_gain(model, np.eye(n), np.eye(p)).filter_gain
         structure = NoiseStructure(Q="diagonal")
 
-        def run(model: LinearModel = model, z: np.ndarray = z, L: np.ndarray = L) -> Any:
+        def run(
+            model: LinearModel = model,
+            z: np.ndarray = z,
+            L: np.ndarray = L,
+            structure: NoiseStructure = structure,
+        ) -> Any:
             return estimate_cm(model, z, filter_gain=L, structure=structure)
 
         seconds, est = best_time(run, repeats)
@@ -186,7 +209,9 @@ def scaling(sizes: tuple[int, ...], n_samples: int, repeats: int) -> list[dict[s
 def run(quick: bool = False) -> dict[str, Any]:
     """All core CM benchmarks; ``quick`` shrinks every size for a smoke run."""
     return {
-        "seed_monte_carlo": seed_monte_carlo(n_runs=500 if quick else 10_000, repeats=1 if quick else 3),
+        "seed_monte_carlo": seed_monte_carlo(
+            n_runs=500 if quick else 10_000, repeats=1 if quick else 3
+        ),
         "long_log": long_log(20_000 if quick else 1_000_000, repeats=1 if quick else 3, loop=True),
         "scaling_n": scaling((2, 4) if quick else (2, 8, 32, 64), 5_000 if quick else 100_000, 1),
     }
@@ -198,7 +223,8 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"### Seed example, M = {seed['n_runs']} runs, N = {seed['n_samples']} (batched)",
         "",
-        "| method | E[Q] | E[R] | var Q | var R | var Q / CRLB | var R / CRLB | paper var Q / R | time |",
+        "| method | E[Q] | E[R] | var Q | var R | var Q / CRLB | var R / CRLB "
+        "| paper var Q / R | time |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, row in seed["rows"].items():
@@ -215,14 +241,19 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| step | time | peak memory |",
         "|---|---|---|",
-        f"| full CM estimate | {log['estimate_seconds']:.3f} s | {log['estimate_peak_mib']:.0f} MiB "
-        f"(data {log['data_mib']:.0f} MiB) |",
+        f"| full CM estimate | {log['estimate_seconds']:.3f} s | "
+        f"{log['estimate_peak_mib']:.0f} MiB (data {log['data_mib']:.0f} MiB) |",
         f"| innovations (Schur + lfilter) | {log['innovations_seconds']:.3f} s | |",
     ]
     if "loop_innovations_seconds" in log:
         lines.append(
             f"| innovations, per-sample Python loop | {log['loop_innovations_seconds']:.3f} s | "
             f"ratio {log['loop_over_vectorised']:.0f}x |"
+        )
+        lines.append(
+            f"| innovations, filterpy KalmanFilter loop | "
+            f"{log['filterpy_innovations_seconds']:.3f} s | "
+            f"ratio {log['filterpy_over_vectorised']:.0f}x |"
         )
     lines += [
         "",

@@ -67,23 +67,36 @@ def observability_index(model: LinearModel) -> int | None:
 
 
 def default_n_lags(model: LinearModel) -> int:
-    """Default number of lags: ``nu + 1`` with ``nu`` the observability index (at least 2).
+    """Default number of autocovariance lags for the correlation method.
 
+    ``nu + 1`` with ``nu`` the observability index of ``(F, H)``, at least 2.
     Lags ``1 .. nu`` determine ``Fbar P H^T - K_p R`` and lag 0 the rest, so by
     Cayley-Hamilton no further lag adds identifiable information in the
     population; unweighted least squares gets noisier with many lags, so the
     default stays at this minimum. Unobservable models get ``n + 1``.
+
+    Parameters
+    ----------
+    model : LinearModel
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, default_n_lags
+    >>> default_n_lags(LinearModel([[0.9]], [[1.0]]))
+    2
+    >>> default_n_lags(LinearModel([[1.0, 1.0], [0.0, 1.0]], [[1.0, 0.0]]))  # nu = 2
+    3
     """
     nu = observability_index(model)
     return max(2, (model.n_states if nu is None else nu) + 1)
 
 
-def default_burn_in(closed_loop: FloatArray, n_samples: int) -> int:
-    """Smallest ``b`` with ``||Fbar^b||_2 <= 0.01``, capped at 10 % of the log.
-
-    After ``b`` steps the start-up transient of the prediction-error
-    covariance (``Fbar^b (P0 - P) Fbar^bT``) is below 1e-4 of its initial size.
-    """
+def burn_in_for(closed_loop: FloatArray, n_samples: int) -> int:
+    """Smallest ``b`` with ``||closed_loop^b||_2 <= 0.01``, capped at 10 % of ``n_samples``."""
     cap = int(BURN_IN_MAX_FRACTION * n_samples)
     power = np.eye(closed_loop.shape[0])
     for b in range(cap + 1):
@@ -91,6 +104,36 @@ def default_burn_in(closed_loop: FloatArray, n_samples: int) -> int:
             return b
         power = power @ closed_loop
     return cap
+
+
+def default_burn_in(model: LinearModel, filter_gain: ArrayLike, n_samples: int) -> int:
+    """Default number of innovations dropped at the start of each log.
+
+    The smallest ``b`` with ``||Fbar^b||_2 <= 0.01`` (``Fbar = F - F L H``),
+    capped at 10 % of the log. After ``b`` steps the start-up transient of the
+    prediction-error covariance, ``Fbar^b (P0 - P) Fbar^bT``, is below 1e-4 of
+    its initial size, and an initial-state error below 1 % of its size.
+
+    Parameters
+    ----------
+    model : LinearModel
+    filter_gain : (n, p) array_like
+        Filter-form gain of the innovation filter.
+    n_samples : int
+        Samples per log.
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, default_burn_in
+    >>> default_burn_in(LinearModel([[0.9]], [[1.0]]), [[0.2]], 401)  # 0.72^15 < 0.01
+    15
+    """
+    L = check_filter_gain(model, filter_gain)
+    return burn_in_for(closed_loop_matrix(model, L), int(n_samples))
 
 
 @dataclass(frozen=True, eq=False)
@@ -316,7 +359,7 @@ def estimate_cm(
     lags = default_n_lags(model) if n_lags is None else check_lags(n_lags)
     n_samples = z.shape[-2]
     if burn_in is None:
-        burn = default_burn_in(closed_loop_matrix(model, L), n_samples)
+        burn = burn_in_for(closed_loop_matrix(model, L), n_samples)
     elif isinstance(burn_in, bool) or not isinstance(burn_in, (int, np.integer)) or burn_in < 0:
         raise DimensionError(f"burn_in must be a non-negative integer, got {burn_in!r}.")
     else:

@@ -1,0 +1,112 @@
+"""The project's own promises: README commands, CLI, public API documentation."""
+
+import inspect
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import filterpy_noisecov
+from filterpy_noisecov.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def readme_commands():
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"```bash\n(.*?)```", text, re.S)
+    assert block, "README.md must start with a bash block of set-up commands"
+    return [line for line in block.group(1).splitlines() if line.strip()]
+
+
+def test_readme_starts_with_two_setup_commands():
+    text = (ROOT / "README.md").read_text()
+    first_block = text.index("```bash")
+    assert text[:first_block].strip().startswith("# filterpy_noisecov")
+    assert "\n## " not in text[:first_block]  # the commands are the first section
+    commands = readme_commands()
+    assert len(commands) == 2
+    assert "noisecov demo" in commands[0]
+    assert '".[test]"' in commands[1] and "pytest" in commands[1]
+
+
+def test_ci_runs_the_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "sed -n 2p" in ci and "README.md" in ci  # the second command, read from the README
+
+
+def test_cli_help_lists_demo(capsys):
+    with pytest.raises(SystemExit) as excinfo:
+        main(["--help"])
+    assert excinfo.value.code == 0
+    out = capsys.readouterr().out
+    assert "demo" in out and "exit codes" in out
+
+
+def test_cli_without_command_exits_2(capsys):
+    assert main([]) == 2
+
+
+def test_cli_bad_runs_exits_2(capsys):
+    with pytest.raises(SystemExit) as excinfo:
+        main(["demo", "--runs", "zero"])
+    assert excinfo.value.code == 2
+    assert "expected a positive integer" in capsys.readouterr().err
+
+
+def test_cli_demo_prints_table_and_json(tmp_path, capsys):
+    out_file = tmp_path / "demo.json"
+    assert main(["demo", "--runs", "300", "--json", str(out_file)]) == 0
+    text = capsys.readouterr().out
+    assert "CM(K = 0.2)" in text and "CM(K = 0)" in text and "CRLB" in text
+    data = json.loads(out_file.read_text())
+    assert data["n_runs"] == 300
+    row = data["rows"]["CM(K = 0.2)"]
+    # 300 runs: the mean is within 5 standard errors of the truth
+    assert abs(row["mean_Q"] - 0.5) < 5 * row["se_mean_Q"]
+    assert row["paper"]["mean_Q"] == 0.49
+
+
+def test_console_script_entry_point_runs():
+    result = subprocess.run(
+        [sys.executable, "-m", "filterpy_noisecov", "--version"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 0 and filterpy_noisecov.__version__ in result.stdout
+
+
+def _public_callables():
+    for name in filterpy_noisecov.__all__:
+        obj = getattr(filterpy_noisecov, name)
+        if inspect.isfunction(obj) or inspect.isclass(obj):
+            yield name, obj
+
+
+@pytest.mark.parametrize(("name", "obj"), list(_public_callables()))
+def test_every_public_parameter_is_documented(name, obj):
+    doc = inspect.getdoc(obj) or ""
+    assert doc, f"{name} has no docstring"
+    if inspect.isclass(obj) and issubclass(obj, Exception):
+        return
+    target = obj.__init__ if inspect.isclass(obj) and "__init__" in vars(obj) else obj
+    try:
+        params = inspect.signature(target).parameters
+    except (TypeError, ValueError):
+        return
+    for param in params:
+        if param in ("self", "cls", "args", "kwargs"):
+            continue
+        if inspect.isclass(obj) and "__init__" not in vars(obj):
+            continue  # dataclass fields are documented as Attributes
+        assert re.search(rf"\b{param}\b", doc), f"{name}: parameter {param!r} is not documented"
+
+
+def test_public_functions_have_examples():
+    for name, obj in _public_callables():
+        if inspect.isfunction(obj):
+            assert "Examples" in (inspect.getdoc(obj) or ""), f"{name} has no Examples section"
