@@ -12,17 +12,13 @@ from numpy.typing import ArrayLike
 from ._innovations import check_filter_gain, closed_loop_matrix
 from ._linalg import FloatArray, SchurForm
 from ._model import LinearModel
-from ._validation import as_covariance, as_float_array
+from ._validation import as_covariance, as_float_array, check_count
 from .exceptions import DataError, DimensionError
 
 
 def check_lags(n_lags: object, name: str = "n_lags") -> int:
     """Validate a lag count (an integer >= 1)."""
-    if isinstance(n_lags, bool) or not isinstance(n_lags, (int, np.integer)) or int(n_lags) < 1:
-        raise DimensionError(
-            f"{name} must be a positive integer (lags 0..{name}-1), got {n_lags!r}."
-        )
-    return int(n_lags)
+    return check_count(n_lags, name, hint=f" (lags 0..{name}-1)")
 
 
 def sample_autocovariance(
@@ -65,9 +61,8 @@ def sample_autocovariance(
             "(n_runs, n_samples, p)."
         )
     lags = check_lags(n_lags)
-    if isinstance(burn_in, bool) or not isinstance(burn_in, (int, np.integer)) or burn_in < 0:
-        raise DimensionError(f"burn_in must be a non-negative integer, got {burn_in!r}.")
-    kept = e[..., int(burn_in) :, :]
+    burn_in = check_count(burn_in, "burn_in", minimum=0)
+    kept = e[..., burn_in:, :]
     n_kept = kept.shape[-2]
     if n_kept < lags:
         raise DataError(

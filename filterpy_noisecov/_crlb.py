@@ -9,8 +9,8 @@ from numpy.typing import ArrayLike
 
 from ._linalg import FloatArray, spectral_radius
 from ._model import LinearModel, NoiseStructure
-from ._validation import as_covariance
-from .exceptions import DimensionError, ModelError
+from ._validation import as_covariance, check_count
+from .exceptions import ModelError
 
 #: Frequency grid used for long logs (the integrand is smooth and periodic).
 MAX_FREQUENCIES = 8192
@@ -74,8 +74,7 @@ def cramer_rao_bound(
     model.require_discrete("the Cramér-Rao bound")
     if spectral_radius(model.F) >= 1.0:
         raise ModelError("the Whittle Cramér-Rao bound needs a stable F (stationary data).")
-    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
-        raise DimensionError(f"n_samples must be a positive integer, got {n_samples!r}.")
+    n_samples = check_count(n_samples, "n_samples")
     Q_arr = as_covariance(Q, "Q", model.n_noise)
     R_arr = as_covariance(R, "R", model.n_outputs)
     resolved = (NoiseStructure() if structure is None else structure).resolve(

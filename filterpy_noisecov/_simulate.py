@@ -10,8 +10,7 @@ from numpy.typing import ArrayLike
 from ._innovations import as_initial_state, as_inputs
 from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply
 from ._model import LinearModel
-from ._validation import as_covariance
-from .exceptions import DimensionError
+from ._validation import as_covariance, check_count
 
 
 @overload
@@ -101,12 +100,9 @@ def simulate(
     (3, 401, 1)
     """
     model.require_discrete("simulate")
-    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
-        raise DimensionError(f"n_samples must be a positive integer, got {n_samples!r}.")
-    if n_runs is not None and (
-        isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1
-    ):
-        raise DimensionError(f"n_runs must be None or a positive integer, got {n_runs!r}.")
+    n_samples = check_count(n_samples, "n_samples")
+    if n_runs is not None:
+        n_runs = check_count(n_runs, "n_runs", hint=" or None")
     Q_arr = as_covariance(Q, "Q", model.n_noise)
     R_arr = as_covariance(R, "R", model.n_outputs)
     generator = np.random.default_rng(rng)

@@ -146,6 +146,16 @@ def as_time_series(
     return array
 
 
+def check_count(value: object, name: str, *, minimum: int = 1, hint: str = "") -> int:
+    """Validate an integer count ``>= minimum`` (bools are refused) and return it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < minimum:
+        kind = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        if minimum == 0:
+            kind = "a non-negative integer"
+        raise DimensionError(f"{name} must be {kind}{hint}, got {value!r}.")
+    return int(value)
+
+
 def readonly(array: FloatArray) -> FloatArray:
     """Mark ``array`` read-only and return it (used for frozen outputs)."""
     array.flags.writeable = False

@@ -35,7 +35,7 @@ from .._linalg import FloatArray, min_eigenvalues, project_psd
 from .._model import LinearModel, NoiseStructure, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
 from .._result import IdentifiabilityReport, NoiseCovEstimate
-from .._validation import as_float_array, as_time_series
+from .._validation import as_float_array, as_time_series, check_count
 from ..exceptions import (
     ConvergenceWarning,
     DataError,
@@ -360,10 +360,8 @@ def estimate_cm(
     n_samples = z.shape[-2]
     if burn_in is None:
         burn = burn_in_for(closed_loop_matrix(model, L), n_samples)
-    elif isinstance(burn_in, bool) or not isinstance(burn_in, (int, np.integer)) or burn_in < 0:
-        raise DimensionError(f"burn_in must be a non-negative integer, got {burn_in!r}.")
     else:
-        burn = int(burn_in)
+        burn = check_count(burn_in, "burn_in", minimum=0)
     n_used = n_samples - burn
     if n_used < 2 * lags:
         raise DataError(
