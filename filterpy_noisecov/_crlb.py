@@ -72,6 +72,7 @@ def cramer_rao_bound(
     [0.0088, 0.0134]
     """
     model.require_discrete("the Cramér-Rao bound")
+    model.require_time_invariant("the Whittle Cramér-Rao bound")
     if spectral_radius(model.F) >= 1.0:
         raise ModelError("the Whittle Cramér-Rao bound needs a stable F (stationary data).")
     n_samples = check_count(n_samples, "n_samples")

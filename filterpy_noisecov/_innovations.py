@@ -80,6 +80,7 @@ def steady_state_gain(model: LinearModel, Q: ArrayLike, R: ArrayLike) -> SteadyS
     (0.4678, 0.421)
     """
     model.require_discrete("a steady-state Kalman gain")
+    model.require_time_invariant("a steady-state Kalman gain")
     Q_arr = as_covariance(Q, "Q", model.n_noise)
     R_arr = as_covariance(R, "R", model.n_outputs, positive_definite=True)
     F, H, G = model.F, model.H, model.G
@@ -105,6 +106,7 @@ def closed_loop_matrix(model: LinearModel, filter_gain: FloatArray) -> FloatArra
 
 def check_filter_gain(model: LinearModel, filter_gain: ArrayLike) -> FloatArray:
     """Validate a filter-form gain's shape and the stability of ``F - K_p H``."""
+    model.require_time_invariant("a fixed-gain innovation filter")
     L = as_matrix(filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True)
     rho = spectral_radius(closed_loop_matrix(model, L))
     if rho >= 1.0:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Union
 
@@ -45,6 +46,14 @@ class LinearModel:
         unspecified period; ``0`` means continuous time, which the estimators
         refuse (discretise the model first).
 
+    Notes
+    -----
+    Any matrix may carry a leading time axis, ``F`` of shape ``(N, n, n)``
+    and so on (the same ``N`` for all), making the model time-varying:
+    ``x[k+1] = F_k x[k] + B_k u[k] + G_k w[k]``, ``z[k] = H_k x[k] + D_k u[k] + v[k]``.
+    Only the 3-OM estimator and :func:`simulate` accept such models; see
+    also :meth:`from_callables`.
+
     Examples
     --------
     >>> import numpy as np
@@ -64,6 +73,7 @@ class LinearModel:
     B: FloatArray
     D: FloatArray
     dt: float | None
+    n_steps: int | None
 
     def __init__(
         self,
@@ -75,52 +85,120 @@ class LinearModel:
         D: ArrayLike | None = None,
         dt: float | bool | None = None,
     ) -> None:
-        F_arr = as_float_array(F, "F")
-        if F_arr.ndim == 3:
-            raise ModelError(
-                f"F has shape {F_arr.shape}: time-varying models are not supported by the "
-                "correlation method; pass a constant (n, n) F."
-            )
-        F_arr = as_matrix(F_arr, "F", (None, None), allow_scalar=True)
-        n = F_arr.shape[0]
-        if F_arr.shape != (n, n):
+        F_arr = _system_matrix(F, "F", (None, None))
+        n = F_arr.shape[-1]
+        if F_arr.shape[-2] != n:
             raise DimensionError(f"F has shape {F_arr.shape} but should be square (n, n).")
-        H_arr = as_matrix(H, "H", (None, n), allow_scalar=n == 1)
-        p = H_arr.shape[0]
-        G_arr = np.eye(n) if G is None else as_matrix(G, "G", (n, None), allow_scalar=n == 1)
+        H_arr = _system_matrix(H, "H", (None, n))
+        p = H_arr.shape[-2]
+        G_arr = np.eye(n) if G is None else _system_matrix(G, "G", (n, None))
         if B is None:
-            D_arr = np.zeros((p, 0)) if D is None else as_matrix(D, "D", (p, None))
-            B_arr = np.zeros((n, D_arr.shape[1]))
+            D_arr = np.zeros((p, 0)) if D is None else _system_matrix(D, "D", (p, None))
+            B_arr = np.zeros((n, D_arr.shape[-1]))
         else:
-            B_arr = as_matrix(B, "B", (n, None), allow_scalar=n == 1)
-            m = B_arr.shape[1]
-            D_arr = np.zeros((p, m)) if D is None else as_matrix(D, "D", (p, m))
+            B_arr = _system_matrix(B, "B", (n, None))
+            m = B_arr.shape[-1]
+            D_arr = np.zeros((p, m)) if D is None else _system_matrix(D, "D", (p, m))
+        steps = {
+            name: a.shape[0]
+            for name, a in zip("FHGBD", (F_arr, H_arr, G_arr, B_arr, D_arr), strict=True)
+            if a.ndim == 3
+        }
+        if len(set(steps.values())) > 1:
+            listed = ", ".join(f"{k} has {v}" for k, v in steps.items())
+            raise DimensionError(
+                f"time-varying matrices disagree on the number of time steps ({listed}); "
+                "give every time-varying matrix the same leading axis (n_samples, ...)."
+            )
         object.__setattr__(self, "F", readonly(F_arr))
         object.__setattr__(self, "H", readonly(H_arr))
         object.__setattr__(self, "G", readonly(G_arr))
         object.__setattr__(self, "B", readonly(B_arr))
         object.__setattr__(self, "D", readonly(D_arr))
         object.__setattr__(self, "dt", _check_dt(dt))
+        object.__setattr__(self, "n_steps", next(iter(steps.values()), None))
+
+    @classmethod
+    def from_callables(
+        cls,
+        F: Callable[[int], ArrayLike] | ArrayLike,
+        H: Callable[[int], ArrayLike] | ArrayLike,
+        n_samples: int,
+        *,
+        G: Callable[[int], ArrayLike] | ArrayLike | None = None,
+        B: Callable[[int], ArrayLike] | ArrayLike | None = None,
+        D: Callable[[int], ArrayLike] | ArrayLike | None = None,
+        dt: float | bool | None = None,
+    ) -> LinearModel:
+        """Time-varying model from per-step callables ``k -> matrix`` (``k = 0 .. N-1``).
+
+        Arguments that are not callable are used as they are (constant or
+        already stacked).
+
+        Parameters
+        ----------
+        F, H, G, B, D : callable or array_like
+            ``F(k)`` returns ``F_k``, and so on.
+        n_samples : int
+            Number of time steps ``N`` to evaluate.
+        dt : float, optional
+            As in :class:`LinearModel`.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from filterpy_noisecov import LinearModel
+        >>> model = LinearModel.from_callables(
+        ...     lambda k: [[0.9]], lambda k: [[1.0 + 0.5 * np.sin(0.1 * k)]], 50)
+        >>> model.is_time_varying, model.H.shape
+        (True, (50, 1, 1))
+        """
+
+        def stack(value: Callable[[int], ArrayLike] | ArrayLike | None) -> ArrayLike | None:
+            if callable(value):
+                return np.stack([np.asarray(value(k), dtype=np.float64) for k in range(n_samples)])
+            return value
+
+        return cls(stack(F), stack(H), G=stack(G), B=stack(B), D=stack(D), dt=dt)  # type: ignore[arg-type]
+
+    @property
+    def is_time_varying(self) -> bool:
+        """True when some matrix carries a leading time axis."""
+        return self.n_steps is not None
+
+    def require_time_invariant(self, purpose: str) -> None:
+        """Raise :class:`ModelError` if the model is time-varying."""
+        if self.is_time_varying:
+            raise ModelError(
+                f"{purpose} needs a time-invariant model, but this one is time-varying "
+                f"({self.n_steps} steps); use method='threeom', which handles F_k, H_k, G_k."
+            )
+
+    def at(self, k: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(F_k, H_k, G_k, B_k, D_k)`` at step ``k`` (constant matrices are returned as is)."""
+        return tuple(  # type: ignore[return-value]
+            a[k] if a.ndim == 3 else a for a in (self.F, self.H, self.G, self.B, self.D)
+        )
 
     @property
     def n_states(self) -> int:
         """Number of states ``n``."""
-        return int(self.F.shape[0])
+        return int(self.F.shape[-1])
 
     @property
     def n_outputs(self) -> int:
         """Number of measured outputs ``p``."""
-        return int(self.H.shape[0])
+        return int(self.H.shape[-2])
 
     @property
     def n_noise(self) -> int:
         """Number of process-noise inputs ``g`` (columns of ``G``)."""
-        return int(self.G.shape[1])
+        return int(self.G.shape[-1])
 
     @property
     def n_inputs(self) -> int:
         """Number of known inputs ``m`` (columns of ``B`` and ``D``)."""
-        return int(self.B.shape[1])
+        return int(self.B.shape[-1])
 
     @property
     def is_continuous(self) -> bool:
@@ -136,10 +214,30 @@ class LinearModel:
             )
 
     def __repr__(self) -> str:
+        steps = f", n_steps={self.n_steps}" if self.is_time_varying else ""
         return (
             f"LinearModel(n_states={self.n_states}, n_outputs={self.n_outputs}, "
-            f"n_noise={self.n_noise}, n_inputs={self.n_inputs}, dt={self.dt})"
+            f"n_noise={self.n_noise}, n_inputs={self.n_inputs}, dt={self.dt}{steps})"
         )
+
+
+def _system_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None]) -> FloatArray:
+    """A constant ``(rows, cols)`` matrix or a time-varying ``(n_steps, rows, cols)`` stack."""
+    arr = as_float_array(value, name)
+    if arr.ndim != 3:
+        return as_matrix(arr, name, shape, allow_scalar=True)
+    want = ", ".join("any" if s is None else str(s) for s in shape)
+    if (
+        any(w is not None and arr.shape[1 + i] != w for i, w in enumerate(shape))
+        or not arr.shape[0]
+    ):
+        raise DimensionError(
+            f"{name} has shape {arr.shape} but should be ({want}) or, time-varying, "
+            f"(n_steps, {want})."
+        )
+    if not np.all(np.isfinite(arr)):
+        raise DimensionError(f"{name} contains NaN or infinite values.")
+    return arr
 
 
 def _check_dt(dt: float | bool | None) -> float | None:

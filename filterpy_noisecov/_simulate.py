@@ -11,6 +11,7 @@ from ._innovations import as_initial_state, as_inputs
 from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply
 from ._model import LinearModel
 from ._validation import as_covariance, check_count
+from .exceptions import DimensionError
 
 
 @overload
@@ -101,6 +102,10 @@ def simulate(
     """
     model.require_discrete("simulate")
     n_samples = check_count(n_samples, "n_samples")
+    if model.n_steps is not None and n_samples > model.n_steps:
+        raise DimensionError(
+            f"n_samples = {n_samples} but the time-varying model has only {model.n_steps} steps."
+        )
     if n_runs is not None:
         n_runs = check_count(n_runs, "n_runs", hint=" or None")
     Q_arr = as_covariance(Q, "Q", model.n_noise)
@@ -118,17 +123,36 @@ def simulate(
     if P0 is not None:
         P0_arr = as_covariance(P0, "P0", n)
         start = start + generator.standard_normal((*lead, n)) @ psd_factor(P0_arr).T
-    noise_to_state = model.G @ psd_factor(Q_arr)
-    drive = right_multiply(
-        generator.standard_normal((*lead, int(n_samples), model.n_noise)), noise_to_state.T
+    w = right_multiply(
+        generator.standard_normal((*lead, n_samples, model.n_noise)), psd_factor(Q_arr).T
     )
-    v = right_multiply(generator.standard_normal((*lead, int(n_samples), p)), psd_factor(R_arr).T)
-    if model.n_inputs:
-        drive = drive + right_multiply(u, model.B.T)
-    states = SchurForm(model.F).recursion(drive, start)
-    z: FloatArray = right_multiply(states, model.H.T) + v
-    if model.n_inputs:
-        z = z + right_multiply(u, model.D.T)
+    v = right_multiply(generator.standard_normal((*lead, n_samples, p)), psd_factor(R_arr).T)
+    if model.is_time_varying:
+        states, z = _simulate_time_varying(model, w, v, u, start)
+    else:
+        drive = right_multiply(w, model.G.T)
+        if model.n_inputs:
+            drive = drive + right_multiply(u, model.B.T)
+        states = SchurForm(model.F).recursion(drive, start)
+        z = right_multiply(states, model.H.T) + v
+        if model.n_inputs:
+            z = z + right_multiply(u, model.D.T)
     if return_states:
         return z, states
     return z
+
+
+def _simulate_time_varying(
+    model: LinearModel, w: FloatArray, v: FloatArray, u: FloatArray, start: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Step-by-step simulation of a time-varying model, vectorised over runs."""
+    n_samples = w.shape[-2]
+    states = np.empty((*w.shape[:-1], model.n_states))
+    z = np.empty_like(v)
+    x = start
+    for k in range(n_samples):
+        F, H, G, B, D = model.at(k)
+        states[..., k, :] = x
+        z[..., k, :] = x @ H.T + u[..., k, :] @ D.T + v[..., k, :]
+        x = x @ F.T + w[..., k, :] @ G.T + u[..., k, :] @ B.T
+    return states, z

@@ -45,7 +45,14 @@ def test_model_defaults():
             {"F": np.eye(2), "H": np.ones((1, 2)), "B": np.ones((2, 2)), "D": np.ones((1, 3))},
             r"D has shape \(1, 3\) but should be \(1, 2\)",
         ),
-        ({"F": np.ones((5, 2, 2)), "H": np.ones((1, 2))}, "time-varying models are not supported"),
+        (
+            {"F": np.ones((5, 2, 2)), "H": np.ones((4, 1, 2))},
+            r"time-varying matrices disagree on the number of time steps \(F has 5, H has 4\)",
+        ),
+        (
+            {"F": np.ones((5, 2, 2)), "H": np.ones((5, 1, 3))},
+            r"H has shape \(5, 1, 3\) but should be",
+        ),
         ({"F": [[np.nan]], "H": [[1.0]]}, "F contains 1 NaN"),
         ({"F": [["a"]], "H": [[1.0]]}, "F could not be converted"),
     ],
@@ -100,3 +107,19 @@ def test_structure_errors(spec, size, message):
         return
     with pytest.raises((DimensionError, ModelError), match=message):
         structure.resolve(size, 1)
+
+
+def test_time_varying_model():
+    from filterpy_noisecov import estimate
+
+    H = np.stack([[[1.0, 0.1 * k]] for k in range(20)])
+    model = LinearModel(np.eye(2) * 0.9, H)
+    assert model.is_time_varying and model.n_steps == 20 and model.n_outputs == 1
+    F_k, H_k, G_k, _, _ = model.at(3)
+    assert np.allclose(H_k, [[1.0, 0.3]]) and np.array_equal(F_k, np.eye(2) * 0.9)
+    assert np.array_equal(G_k, np.eye(2))
+    with pytest.raises(ModelError, match="the correlation method needs a time-invariant model"):
+        estimate(model, np.ones((20, 1)), filter_gain=np.zeros((2, 1)))
+    same = LinearModel.from_callables(np.eye(2) * 0.9, lambda k: [[1.0, 0.1 * k]], 20)
+    assert np.array_equal(same.H, model.H)
+    assert "n_steps=20" in repr(model)

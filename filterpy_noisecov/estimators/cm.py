@@ -91,6 +91,7 @@ def default_n_lags(model: LinearModel) -> int:
     >>> default_n_lags(LinearModel([[1.0, 1.0], [0.0, 1.0]], [[1.0, 0.0]]))  # nu = 2
     3
     """
+    model.require_time_invariant("default_n_lags")
     nu = observability_index(model)
     return max(2, (model.n_states if nu is None else nu) + 1)
 
@@ -352,6 +353,7 @@ def estimate_cm(
     array([0.5, 1. ])
     """
     model.require_discrete("the correlation method")
+    model.require_time_invariant("the correlation method")
     z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
     L, gain_source = resolve_gain(model, filter_gain, Q0, R0)
     u = as_inputs(model, inputs, z)
@@ -425,6 +427,7 @@ def estimate_cm_from_autocovariance(
     (0.5, 1.0)
     """
     model.require_discrete("the correlation method")
+    model.require_time_invariant("the correlation method")
     L = check_filter_gain(model, filter_gain)
     C = as_float_array(autocovariance, "autocovariance")
     p = model.n_outputs
