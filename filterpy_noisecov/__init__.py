@@ -12,7 +12,13 @@ from ._crlb import cramer_rao_bound
 from ._estimate import METHODS, estimate
 from ._innovations import SteadyStateGain, innovations, steady_state_gain
 from ._model import CovarianceStructure, LinearModel, NoiseStructure
-from ._result import IdentifiabilityReport, NoiseCovEstimate
+from ._result import (
+    CMEstimate,
+    IdentifiabilityReport,
+    NoiseCovEstimate,
+    ThreeOMEstimate,
+    Trajectory,
+)
 from ._simulate import simulate
 from .estimators.cm import (
     default_burn_in,
@@ -20,11 +26,14 @@ from .estimators.cm import (
     estimate_cm,
     estimate_cm_from_autocovariance,
 )
+from .estimators.threeom import estimate_threeom
 from .exceptions import (
     ConvergenceWarning,
     CovarianceError,
     DataError,
     DimensionError,
+    DivergenceError,
+    DivergenceWarning,
     IdentifiabilityError,
     IndefiniteEstimateWarning,
     ModelError,
@@ -37,11 +46,14 @@ __version__ = "0.1.0"
 
 __all__ = [
     "METHODS",
+    "CMEstimate",
     "ConvergenceWarning",
     "CovarianceError",
     "CovarianceStructure",
     "DataError",
     "DimensionError",
+    "DivergenceError",
+    "DivergenceWarning",
     "IdentifiabilityError",
     "IdentifiabilityReport",
     "IndefiniteEstimateWarning",
@@ -52,6 +64,8 @@ __all__ = [
     "NoiseCovWarning",
     "NoiseStructure",
     "SteadyStateGain",
+    "ThreeOMEstimate",
+    "Trajectory",
     "UnstableFilterError",
     "__version__",
     "cramer_rao_bound",
@@ -60,6 +74,7 @@ __all__ = [
     "estimate",
     "estimate_cm",
     "estimate_cm_from_autocovariance",
+    "estimate_threeom",
     "innovations",
     "sample_autocovariance",
     "simulate",

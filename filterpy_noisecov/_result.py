@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -103,12 +103,21 @@ class IdentifiabilityReport:
         )
 
 
+def _freeze(array: Any) -> Any:
+    if array is None:
+        return None
+    out = np.array(array, copy=True)
+    out.flags.writeable = False
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class NoiseCovEstimate:
-    """Estimated noise covariances and everything needed to judge them.
+    """Estimated noise covariances: the fields every estimator fills.
 
     Arrays are read-only. For a batch of logs every per-run field carries a
-    leading ``n_runs`` axis (``Q`` is ``(n_runs, g, g)``).
+    leading ``n_runs`` axis (``Q`` is ``(n_runs, g, g)``). Method-specific
+    results (:class:`CMEstimate`, :class:`ThreeOMEstimate`) add diagnostics.
 
     Attributes
     ----------
@@ -117,15 +126,87 @@ class NoiseCovEstimate:
     R : (p, p) or (n_runs, p, p) ndarray
         Measurement-noise covariance.
     method : str
-        Estimator name, e.g. ``"cm"``.
+        Estimator name: ``"cm"``, ``"threeom"`` or ``"ekf"``.
     variant : str
-        Human-readable variant, e.g. ``"filter gain"`` or ``"K = 0 predictor"``.
+        Human-readable variant, e.g. ``"K = 0 predictor"``.
     options : Mapping
         The options actually used (defaults filled in).
     parameter_names : tuple of str
         Names of the free parameters ``theta``.
     theta : (k,) or (n_runs, k) ndarray
-        Free parameters of the returned ``Q``, ``R``.
+        Free parameters of the returned ``Q``, ``R`` (in the estimator's
+        coordinates, e.g. log-variances for 3-OM).
+    n_samples : int
+        Samples per log.
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    method: str
+    variant: str
+    options: Mapping[str, Any]
+    parameter_names: tuple[str, ...]
+    theta: FloatArray
+    n_samples: int
+
+    _array_fields: ClassVar[tuple[str, ...]] = ("Q", "R", "theta")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+        for cls in type(self).__mro__:
+            for name in vars(cls).get("_array_fields", ()):
+                object.__setattr__(self, name, _freeze(getattr(self, name)))
+
+    @property
+    def batched(self) -> bool:
+        """True when the estimate holds one result per run."""
+        return self.Q.ndim == 3
+
+    @property
+    def n_runs(self) -> int | None:
+        """Number of runs of a batched estimate (``None`` for a single log)."""
+        return int(self.Q.shape[0]) if self.batched else None
+
+    def _parameter_lines(self) -> list[str]:
+        theta = np.atleast_2d(self.theta)
+        lines = []
+        if self.batched:
+            finite = theta[np.all(np.isfinite(theta), axis=1)]
+            lines.append(f"  runs: {theta.shape[0]}; parameter mean (std) across runs:")
+            spread = finite.std(axis=0, ddof=1) if finite.shape[0] > 1 else np.zeros(theta.shape[1])
+            mean = finite.mean(axis=0) if finite.shape[0] else np.full(theta.shape[1], np.nan)
+            for i, name in enumerate(self.parameter_names):
+                lines.append(f"    {name:>16s} = {mean[i]:.6g} ({spread[i]:.3g})")
+        else:
+            for i, name in enumerate(self.parameter_names):
+                lines.append(f"    {name:>16s} = {theta[0, i]:.6g}")
+        return lines
+
+    def _extra_lines(self) -> list[str]:
+        return []
+
+    def summary(self) -> str:
+        """Readable multi-line report of the estimate and its diagnostics."""
+        lines = [f"Noise covariance estimate: {self.method} ({self.variant})"]
+        lines += self._extra_lines()
+        lines += self._parameter_lines()
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dictionary of every field (arrays as nested lists, NaN as None)."""
+        data: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
+        return dict(_jsonable(data))
+
+
+@dataclass(frozen=True, eq=False)
+class CMEstimate(NoiseCovEstimate):
+    """Result of the correlation method (:func:`estimate_cm`).
+
+    Attributes
+    ----------
     Q_unconstrained, R_unconstrained : ndarray
         Unconstrained least-squares solution (equal to ``Q``, ``R`` when it is PSD
         or when ``constraint="none"``).
@@ -135,8 +216,6 @@ class NoiseCovEstimate:
         True where the PSD constraint changed the answer.
     converged : bool or (n_runs,) ndarray
         False where the constrained solver hit its iteration limit.
-    n_samples : int
-        Samples per log.
     n_used : int
         Innovations used after the burn-in.
     burn_in : int
@@ -150,19 +229,11 @@ class NoiseCovEstimate:
     identifiability : IdentifiabilityReport
     """
 
-    Q: FloatArray
-    R: FloatArray
-    method: str
-    variant: str
-    options: Mapping[str, Any]
-    parameter_names: tuple[str, ...]
-    theta: FloatArray
     Q_unconstrained: FloatArray
     R_unconstrained: FloatArray
     min_eigenvalues: FloatArray
     constraint_active: BoolArray
     converged: BoolArray
-    n_samples: int
     n_used: int
     burn_in: int
     n_lags: int
@@ -171,55 +242,26 @@ class NoiseCovEstimate:
     fitted_autocovariance: FloatArray
     identifiability: IdentifiabilityReport
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
-        for name in (
-            "Q",
-            "R",
-            "theta",
-            "Q_unconstrained",
-            "R_unconstrained",
-            "min_eigenvalues",
-            "constraint_active",
-            "converged",
-            "filter_gain",
-            "sample_autocovariance",
-            "fitted_autocovariance",
-        ):
-            array = np.array(getattr(self, name), copy=True)
-            array.flags.writeable = False
-            object.__setattr__(self, name, array)
+    _array_fields: ClassVar[tuple[str, ...]] = (
+        "Q_unconstrained",
+        "R_unconstrained",
+        "min_eigenvalues",
+        "constraint_active",
+        "converged",
+        "filter_gain",
+        "sample_autocovariance",
+        "fitted_autocovariance",
+    )
 
-    @property
-    def batched(self) -> bool:
-        """True when the estimate holds one result per run."""
-        return self.Q.ndim == 3
-
-    @property
-    def n_runs(self) -> int | None:
-        """Number of runs of a batched estimate (``None`` for a single log)."""
-        return int(self.Q.shape[0]) if self.batched else None
-
-    def summary(self) -> str:
-        """Readable multi-line report of the estimate and its diagnostics."""
+    def _extra_lines(self) -> list[str]:
         ident = self.identifiability
         lines = [
-            f"Noise covariance estimate: {self.method} ({self.variant})",
             f"  samples per log {self.n_samples}, burn-in {self.burn_in}, used {self.n_used}, "
             f"lags 0..{self.n_lags - 1}",
             f"  identifiability: rank {ident.rank}/{ident.n_parameters}, "
             f"condition number {ident.condition_number:.3g}",
             f"  constraint: {self.options.get('constraint')}",
         ]
-        theta = np.atleast_2d(self.theta)
-        if self.batched:
-            lines.append(f"  runs: {theta.shape[0]}; parameter mean (std) across runs:")
-            spread = theta.std(axis=0, ddof=1) if theta.shape[0] > 1 else np.zeros(theta.shape[1])
-            for i, name in enumerate(self.parameter_names):
-                lines.append(f"    {name:>12s} = {theta[:, i].mean():.6g} ({spread[i]:.3g})")
-        else:
-            for i, name in enumerate(self.parameter_names):
-                lines.append(f"    {name:>12s} = {theta[0, i]:.6g}")
         mins = np.atleast_2d(self.min_eigenvalues)
         n_indef = int(np.count_nonzero(np.any(mins < 0, axis=-1)))
         lines.append(
@@ -234,30 +276,83 @@ class NoiseCovEstimate:
                 f"  WARNING: constrained solver did not converge in "
                 f"{int(np.count_nonzero(~self.converged))} run(s)"
             )
-        return "\n".join(lines)
+        return lines
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """``theta_hat`` and ``P_theta`` after every measurement update.
+
+    Attributes
+    ----------
+    theta : (N, k) or (n_runs, N, k) ndarray
+    P_theta : (N, k, k) or (n_runs, N, k, k) ndarray
+    """
+
+    theta: FloatArray
+    P_theta: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "theta", _freeze(self.theta))
+        object.__setattr__(self, "P_theta", _freeze(self.P_theta))
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-safe dictionary of every field (arrays as nested lists)."""
-        data = {
-            "method": self.method,
-            "variant": self.variant,
-            "options": dict(self.options),
-            "Q": self.Q,
-            "R": self.R,
-            "parameter_names": list(self.parameter_names),
-            "theta": self.theta,
-            "Q_unconstrained": self.Q_unconstrained,
-            "R_unconstrained": self.R_unconstrained,
-            "min_eigenvalues": self.min_eigenvalues,
-            "constraint_active": self.constraint_active,
-            "converged": self.converged,
-            "n_samples": self.n_samples,
-            "n_used": self.n_used,
-            "burn_in": self.burn_in,
-            "n_lags": self.n_lags,
-            "filter_gain": self.filter_gain,
-            "sample_autocovariance": self.sample_autocovariance,
-            "fitted_autocovariance": self.fitted_autocovariance,
-            "identifiability": self.identifiability.to_dict(),
-        }
-        return dict(_jsonable(data))
+        """JSON-safe dictionary."""
+        return dict(_jsonable({"theta": self.theta, "P_theta": self.P_theta}))
+
+
+@dataclass(frozen=True, eq=False)
+class ThreeOMEstimate(NoiseCovEstimate):
+    """Result of the recursive estimators (:func:`estimate_threeom`, plain EKF).
+
+    Attributes
+    ----------
+    theta_covariance : (k, k) or (n_runs, k, k) ndarray
+        ``P_theta`` after the last sample (in ``theta`` coordinates).
+    diverged : bool or (n_runs,) ndarray
+        True where the recursion produced NaN/inf or an indefinite
+        ``P_theta``; those runs have NaN ``Q`` and ``R``.
+    diverged_at : int or (n_runs,) ndarray
+        Sample index of the divergence (-1 where none).
+    log_likelihood : float or (n_runs,) ndarray
+        Gaussian log-likelihood of the innovations along the run (with the
+        changing ``theta_hat``; a diagnostic, not the exact likelihood).
+    trajectory : Trajectory or None
+        ``theta_hat`` and ``P_theta`` after every measurement, on request.
+    """
+
+    theta_covariance: FloatArray
+    diverged: BoolArray
+    diverged_at: np.ndarray[Any, np.dtype[np.int64]]
+    log_likelihood: FloatArray
+    trajectory: Trajectory | None
+
+    _array_fields: ClassVar[tuple[str, ...]] = (
+        "theta_covariance",
+        "diverged",
+        "diverged_at",
+        "log_likelihood",
+    )
+
+    @property
+    def theta_standard_errors(self) -> FloatArray:
+        """``sqrt(diag(P_theta))``: the estimator's own uncertainty of ``theta``."""
+        return np.asarray(
+            np.sqrt(np.maximum(np.diagonal(self.theta_covariance, axis1=-2, axis2=-1), 0.0))
+        )
+
+    def _extra_lines(self) -> list[str]:
+        lines = [
+            f"  samples per log {self.n_samples}, parametrisation "
+            f"{self.options.get('parametrisation')}",
+        ]
+        n_div = int(np.count_nonzero(self.diverged))
+        if n_div:
+            lines.append(f"  WARNING: diverged in {n_div} run(s) (Q, R set to NaN there)")
+        if not self.batched:
+            se = self.theta_standard_errors
+            lines.append(
+                "  theta standard errors: "
+                + ", ".join(f"{n} {v:.3g}" for n, v in zip(self.parameter_names, se, strict=True))
+            )
+        return lines

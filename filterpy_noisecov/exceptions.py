@@ -12,6 +12,8 @@ __all__ = [
     "CovarianceError",
     "DataError",
     "DimensionError",
+    "DivergenceError",
+    "DivergenceWarning",
     "IdentifiabilityError",
     "IndefiniteEstimateWarning",
     "ModelError",
@@ -59,3 +61,11 @@ class IndefiniteEstimateWarning(NoiseCovWarning):
 
 class ConvergenceWarning(NoiseCovWarning):
     """An iterative solver stopped at its iteration limit before converging."""
+
+
+class DivergenceError(NoiseCovError):
+    """A recursive estimator produced NaN/inf or lost positive definiteness."""
+
+
+class DivergenceWarning(NoiseCovWarning):
+    """Some runs of a batched recursive estimate diverged (they are flagged)."""

@@ -91,6 +91,8 @@ def _public_callables():
 def test_every_public_parameter_is_documented(name, obj):
     doc = inspect.getdoc(obj) or ""
     assert doc, f"{name} has no docstring"
+    if inspect.isclass(obj):  # dataclass fields may be documented on a base class
+        doc = "\n".join(inspect.getdoc(c) or "" for c in obj.__mro__ if c is not object)
     if inspect.isclass(obj) and issubclass(obj, Exception):
         return
     target = obj.__init__ if inspect.isclass(obj) and "__init__" in vars(obj) else obj

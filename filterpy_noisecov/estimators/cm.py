@@ -34,7 +34,7 @@ from .._innovations import (
 from .._linalg import FloatArray, min_eigenvalues, project_psd
 from .._model import LinearModel, NoiseStructure, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
-from .._result import IdentifiabilityReport, NoiseCovEstimate
+from .._result import CMEstimate, IdentifiabilityReport
 from .._validation import as_float_array, as_time_series, check_count
 from ..exceptions import (
     ConvergenceWarning,
@@ -285,7 +285,7 @@ def estimate_cm(
     structure: NoiseStructure | None = None,
     constraint: Constraint = "psd",
     rank_rtol: float = DEFAULT_RANK_RTOL,
-) -> NoiseCovEstimate:
+) -> CMEstimate:
     """Estimate Q and R by autocovariance least squares (the correlation method).
 
     The measurements run through a fixed-gain filter; the sample
@@ -330,7 +330,7 @@ def estimate_cm(
 
     Returns
     -------
-    NoiseCovEstimate
+    CMEstimate
 
     Raises
     ------
@@ -397,7 +397,7 @@ def estimate_cm_from_autocovariance(
     constraint: Constraint = "psd",
     rank_rtol: float = DEFAULT_RANK_RTOL,
     n_used: int | None = None,
-) -> NoiseCovEstimate:
+) -> CMEstimate:
     """Solve the CM least squares from given autocovariances ``C[0..n_lags-1]``.
 
     Use it with autocovariances computed elsewhere (logged innovations, or the
@@ -493,7 +493,7 @@ def solve_cm(
     *,
     n_samples: int,
     burn_in: int,
-) -> NoiseCovEstimate:
+) -> CMEstimate:
     """Solve the (constrained) least squares for one or many autocovariance stacks."""
     _check_constraint(constraint)
     single = autocovariance.ndim == 3
@@ -541,7 +541,7 @@ def solve_cm(
     def pick(array: np.ndarray[Any, np.dtype[Any]]) -> np.ndarray[Any, np.dtype[Any]]:
         return array[0] if single else array
 
-    return NoiseCovEstimate(
+    return CMEstimate(
         Q=pick(Q),
         R=pick(R),
         method="cm",

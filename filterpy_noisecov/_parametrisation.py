@@ -1,0 +1,122 @@
+"""Nonlinear parametrisations of Q and R for the recursive (3-OM, EKF) estimators.
+
+``linear``: ``M = offset + sum theta_i E_i`` (any structure, constant Jacobian).
+``log``:    positivity by construction -- diagonal entries are ``exp(theta)``;
+a full matrix is ``L L^T`` with ``L`` lower triangular, ``L_ii = exp(theta_ii / 2)``
+and ``L_ij = theta_ij`` (log-Cholesky, scaled so that ``theta_ii`` is the log
+variance whenever the matrix is diagonal, as in the diagonal parametrisation);
+with fixed entries, free diagonal entries are ``exp(theta)`` and free
+off-diagonal entries linear.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ._linalg import FloatArray
+from ._model import CovarianceStructure
+from .exceptions import CovarianceError, ModelError
+
+Parametrisation = Literal["log", "linear"]
+
+
+@dataclass(frozen=True, eq=False)
+class MatrixParametrisation:
+    """``theta -> (M(theta), dM/dtheta)`` for one covariance matrix."""
+
+    structure: CovarianceStructure
+    kind: Parametrisation
+    symbol: str
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("log", "linear"):
+            raise ModelError(f"parametrisation must be 'log' or 'linear', got {self.kind!r}.")
+        if self.kind == "log" and self.structure.kind == "basis":
+            raise ModelError(
+                f"the log parametrisation needs a full, diagonal or known-entry structure of "
+                f"{self.symbol}; use parametrisation='linear' with basis matrices."
+            )
+
+    @property
+    def n_parameters(self) -> int:
+        """Number of free parameters."""
+        return self.structure.n_parameters
+
+    def _is_diag(self) -> np.ndarray:
+        """Which basis matrices are a single diagonal unit entry."""
+        basis = self.structure.basis
+        off = basis - np.einsum("kii->ki", basis)[:, :, None] * np.eye(self.structure.size)
+        return np.asarray(~np.any(off, axis=(1, 2)), dtype=bool)
+
+    def _lower_index(self) -> np.ndarray:
+        """``(k, 2)`` position ``(i, j)``, ``i >= j``, of each full-structure parameter."""
+        return np.array([np.argwhere(np.tril(b))[0] for b in self.structure.basis])
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Parameter names, ``"log Q[0,0]"`` for log-coordinates."""
+        if self.kind == "linear":
+            return self.structure.names
+        if self.structure.kind == "full":
+            return tuple(
+                f"log-chol {n}" if d else f"chol {n}"
+                for n, d in zip(self.structure.names, self._is_diag(), strict=True)
+            )
+        return tuple(
+            f"log {n}" if d else n
+            for n, d in zip(self.structure.names, self._is_diag(), strict=True)
+        )
+
+    def evaluate(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``M(theta)`` and its Jacobian ``dM/dtheta`` for ``theta`` of shape ``(..., k)``."""
+        s = self.structure
+        basis = s.basis
+        if self.kind == "linear":
+            M = s.matrix(theta)
+            return M, np.broadcast_to(basis, (*theta.shape[:-1], *basis.shape))
+        diag = self._is_diag()
+        if s.kind == "full":
+            size = s.size
+            index = self._lower_index()
+            L = np.zeros((*theta.shape[:-1], size, size))
+            values = np.where(diag, np.exp(0.5 * theta), theta)
+            L[..., index[:, 0], index[:, 1]] = values
+            M = L @ np.swapaxes(L, -1, -2)
+            E = np.zeros((*theta.shape, size, size))
+            k_idx = np.arange(theta.shape[-1])
+            E[..., k_idx, index[:, 0], index[:, 1]] = np.where(diag, 0.5 * values, 1.0)
+            LE = E @ np.swapaxes(L, -1, -2)[..., None, :, :]
+            jac = LE + np.swapaxes(LE, -1, -2)
+            return M, jac
+        coef = np.where(diag, np.exp(theta), theta)
+        M = s.offset + np.tensordot(coef, basis, axes=(-1, 0))
+        scale = np.where(diag, coef, 1.0)
+        return M, scale[..., None, None] * basis
+
+    def initial(self, matrix: FloatArray) -> FloatArray:
+        """Parameters whose matrix matches the guess ``matrix`` (in the structure)."""
+        s = self.structure
+        if self.kind == "linear":
+            return s.parameters(matrix)
+        diag = self._is_diag()
+        if s.kind == "full":
+            try:
+                L = np.linalg.cholesky(0.5 * (matrix + matrix.T))
+            except np.linalg.LinAlgError as exc:
+                raise CovarianceError(
+                    f"{self.symbol}0 must be positive definite for the log-Cholesky "
+                    f"parametrisation of a full {self.symbol}."
+                ) from exc
+            index = self._lower_index()
+            values = L[index[:, 0], index[:, 1]]
+            return np.where(diag, 2.0 * np.log(np.where(diag, values, 1.0)), values)
+        linear = s.parameters(matrix)
+        if np.any(linear[diag] <= 0):
+            raise CovarianceError(
+                f"the log parametrisation needs positive diagonal entries of {self.symbol}0, "
+                f"got {linear[diag]}."
+            )
+        return np.where(diag, np.log(np.where(diag, linear, 1.0)), linear)
