@@ -17,8 +17,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_cm
+import bench_threeom
 
-BENCHMARKS = {"cm_core": bench_cm}
+BENCHMARKS = {"cm_core": bench_cm, "threeom": bench_threeom}
 
 
 def machine() -> dict[str, object]:

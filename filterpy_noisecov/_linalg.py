@@ -67,11 +67,44 @@ def psd_factor(matrix: FloatArray) -> FloatArray:
 
 
 def min_eigenvalues(matrices: FloatArray) -> FloatArray:
-    """Smallest eigenvalue of each symmetric matrix in a stack (``(...,)``)."""
+    """Smallest eigenvalue of each symmetric matrix in a stack (``(...,)``).
+
+    Closed forms for 1 x 1 and 2 x 2 (the common small cases in batched
+    recursions, where LAPACK's per-matrix overhead dominates).
+    """
     sym = 0.5 * (matrices + np.swapaxes(matrices, -1, -2))
-    if sym.shape[-1] == 0:
+    size = sym.shape[-1]
+    if size == 0:
         return np.zeros(sym.shape[:-2])
+    if size == 1:
+        return np.asarray(sym[..., 0, 0], dtype=np.float64)
+    if size == 2:
+        a, b, d = sym[..., 0, 0], sym[..., 0, 1], sym[..., 1, 1]
+        return np.asarray(0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b**2), dtype=np.float64)
     return np.asarray(np.linalg.eigvalsh(sym)[..., 0], dtype=np.float64)
+
+
+def inverse_and_logdet(matrices: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Inverse, log-determinant and determinant sign of each matrix in a stack.
+
+    Closed forms for 1 x 1 and 2 x 2 matrices; LAPACK otherwise. Meant for
+    small, well-conditioned SPD matrices such as innovation covariances.
+    """
+    size = matrices.shape[-1]
+    if size == 1:
+        det = matrices[..., 0, 0]
+        inv = 1.0 / matrices
+    elif size == 2:
+        a, b = matrices[..., 0, 0], matrices[..., 0, 1]
+        c, d = matrices[..., 1, 0], matrices[..., 1, 1]
+        det = a * d - b * c
+        inv = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
+    else:
+        sign, logdet = np.linalg.slogdet(matrices)
+        return np.asarray(np.linalg.inv(matrices)), np.asarray(logdet), np.asarray(sign)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logdet = np.log(np.abs(det))
+    return np.asarray(inv), np.asarray(logdet), np.asarray(np.sign(det))
 
 
 class SchurForm:

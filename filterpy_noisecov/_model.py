@@ -298,6 +298,8 @@ class CovarianceStructure:
 
     def parameters(self, matrix: FloatArray) -> FloatArray:
         """Least-squares ``theta`` with ``M(theta)`` closest to ``matrix`` (``(..., m, m)``)."""
+        if self.n_parameters == 0:
+            return np.zeros((*np.shape(matrix)[:-2], 0))
         flat = self.basis.reshape(self.n_parameters, -1)
         target = (np.asarray(matrix) - self.offset).reshape(*np.shape(matrix)[:-2], -1)
         solution = np.linalg.lstsq(

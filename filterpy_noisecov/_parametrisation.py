@@ -60,7 +60,7 @@ class MatrixParametrisation:
         """Parameter names, ``"log Q[0,0]"`` for log-coordinates."""
         if self.kind == "linear":
             return self.structure.names
-        if self.structure.kind == "full":
+        if self.structure.kind == "full" and self.structure.size > 1:
             return tuple(
                 f"log-chol {n}" if d else f"chol {n}"
                 for n, d in zip(self.structure.names, self._is_diag(), strict=True)

@@ -16,6 +16,7 @@ EPILOG = """examples:
   noisecov demo                 reproduce the SYSID 2009 table (10^4 runs)
   noisecov demo --runs 1000     a quicker, noisier reproduction
   noisecov demo --json out.json also write the numbers as JSON
+  noisecov demo --figure q.png  also draw the slide-17 figure (EKF vs 3-OM)
 
 exit codes: 0 success, 2 bad usage or input"""
 
@@ -44,13 +45,15 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="reproduce the SYSID 2009 comparison table on the built-in example",
         description="Run the paper's Monte Carlo experiment (x[k+1] = 0.9 x[k] + w, z = x + v) "
-        "and print the estimates next to the paper's numbers and the Cramér-Rao bound.",
+        "with 3-OM and the correlation methods, and print the estimates next to the paper's "
+        "numbers and the Cramér-Rao bound.",
     )
     demo.add_argument("--runs", type=_positive_int, default=10_000, help="Monte Carlo runs (10000)")
     demo.add_argument("--seed", type=int, default=2009, help="random seed (2009)")
     demo.add_argument(
         "--json", metavar="FILE", help="write the results as JSON to FILE ('-' = stdout)"
     )
+    demo.add_argument("--figure", metavar="PNG", help="also draw the slide-17 figure into PNG")
     return parser
 
 
@@ -62,9 +65,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     if args.command == "demo":
-        from ._demo import format_seed_table, run_seed_experiment
+        from ._demo import format_seed_table, plot_slide17, run_seed_experiment
 
         result = run_seed_experiment(n_runs=args.runs, rng=args.seed)
+        if args.figure:
+            try:
+                result["figure"] = str(plot_slide17(args.figure, rng=args.seed))
+            except OSError as exc:
+                print(f"noisecov: cannot write {args.figure}: {exc}", file=sys.stderr)
+                return 2
         if args.json == "-":
             json.dump(result, sys.stdout, indent=2)
             sys.stdout.write("\n")

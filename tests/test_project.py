@@ -57,17 +57,27 @@ def test_cli_bad_runs_exits_2(capsys):
     assert "expected a positive integer" in capsys.readouterr().err
 
 
-def test_cli_demo_prints_table_and_json(tmp_path, capsys):
-    out_file = tmp_path / "demo.json"
-    assert main(["demo", "--runs", "300", "--json", str(out_file)]) == 0
+def test_cli_demo_prints_table_json_and_figure(tmp_path, capsys):
+    out_file, png = tmp_path / "demo.json", tmp_path / "slide17.png"
+    assert main(["demo", "--runs", "300", "--json", str(out_file), "--figure", str(png)]) == 0
     text = capsys.readouterr().out
-    assert "CM(K = 0.2)" in text and "CM(K = 0)" in text and "CRLB" in text
+    for row in (
+        "3-OM(1, 0.5)",
+        "3-OM(2, 2)",
+        "3-OM(2, 2) slide",
+        "CM(K = 0.2)",
+        "CM(K = 0)",
+        "CRLB",
+    ):
+        assert row in text
     data = json.loads(out_file.read_text())
     assert data["n_runs"] == 300
     row = data["rows"]["CM(K = 0.2)"]
     # 300 runs: the mean is within 5 standard errors of the truth
     assert abs(row["mean_Q"] - 0.5) < 5 * row["se_mean_Q"]
     assert row["paper"]["mean_Q"] == 0.49
+    assert data["rows"]["3-OM(2, 2) slide"]["paper"] is None
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
 def test_console_script_entry_point_runs():

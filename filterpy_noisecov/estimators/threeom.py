@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._innovations import as_initial_state, as_inputs
-from .._linalg import FloatArray, project_psd
+from .._linalg import FloatArray, inverse_and_logdet, min_eigenvalues, project_psd
 from .._model import LinearModel, NoiseStructure
 from .._parametrisation import MatrixParametrisation, Parametrisation
 from .._result import ThreeOMEstimate, Trajectory
@@ -84,10 +84,6 @@ class _RunOutput(NamedTuple):
     reasons: list[str]
     trajectory_theta: FloatArray | None
     trajectory_P: FloatArray | None
-
-
-def _solve_sym(S: FloatArray, rhs: FloatArray) -> FloatArray:
-    return np.asarray(np.linalg.solve(S, rhs))
 
 
 def run_recursion(
@@ -132,18 +128,17 @@ def run_recursion(
     traj_theta = np.empty((runs, n_samples, k)) if keep_trajectory else None
     traj_P = np.empty((runs, n_samples, k, k)) if keep_trajectory else None
     eye_n = np.eye(n)
+    R, dR = param_R.evaluate(theta[:, kq:])
     for step in range(n_samples):
         F, H, G, B, D = model.at(step)
-        # ---- measurement update -------------------------------------------------------
-        R, dR = param_R.evaluate(theta[:, kq:])
+        # ---- measurement update (R, dR evaluated at theta[k|k-1]) -------------------------
         e = z[:, step] - x @ H.T - u[:, step] @ D.T
         S = H @ Px @ H.T + R
         S = 0.5 * (S + np.swapaxes(S, 1, 2))
-        PxHt = Px @ H.T
-        K = np.swapaxes(_solve_sym(S, np.swapaxes(PxHt, 1, 2)), 1, 2)  # P H^T S^-1
+        S_inv, logdet, sign = inverse_and_logdet(S)
+        K = Px @ H.T @ S_inv
         A = eye_n - K @ H
-        Sie = _solve_sym(S, e[..., None])[..., 0]
-        sign, logdet = np.linalg.slogdet(S)
+        Sie = np.einsum("mab,mb->ma", S_inv, e)
         loglik -= 0.5 * (logdet + np.einsum("mp,mp->m", e, Sie) + p * np.log(2 * np.pi))
         N = np.zeros((runs, k, p, p))
         if flags.r_moments and kr:
@@ -151,10 +146,9 @@ def run_recursion(
         Gi = H @ Mom @ H.T + N if flags.third_moments else N
         C = np.einsum("mnk,pn->mkp", Pxt, H)  # (M, k, p)
         dtheta = np.einsum("mkp,mp->mk", C, Sie)
-        SiCt = _solve_sym(S, np.swapaxes(C, 1, 2))  # S^-1 C^T (M, p, k)
-        fisher = C @ SiCt
+        fisher = C @ S_inv @ np.swapaxes(C, 1, 2)
         if flags.quadratic:
-            T = _solve_sym(S[:, None], Gi)  # S^-1 G(i)
+            T = S_inv[:, None] @ Gi  # S^-1 G(i)
             trace_T = np.einsum("mkaa->mk", T)
             dtheta = dtheta + 0.5 * (np.einsum("ma,mkab,mb->mk", Sie, Gi, Sie) - trace_T)
             fisher = fisher + 0.5 * np.einsum("miab,mjba->mij", T, T)
@@ -198,12 +192,12 @@ def run_recursion(
         else:
             Mom_next = F @ Mom_new @ F.T if flags.third_moments else Mom_new
         Pt_next = Pt_new + Q_theta
+        R_next, dR_next = param_R.evaluate(theta_new[:, kq:])
         # ---- divergence: stop (freeze) a run at its first bad step ------------------------
-        bad, why = _check(theta_new, Pt_next, Px_next, sign)
-        newly = alive & bad
-        for r in np.nonzero(newly)[0]:
+        bad = _diverged(theta_new, Pt_next, Px_next, sign, Q, R_next)
+        for r in np.nonzero(alive & bad)[0]:
             diverged_at[r] = step
-            reasons[r] = why[r]
+            reasons[r] = _reason(theta_new[r], Pt_next[r], Px_next[r], sign[r], Q[r], R_next[r])
         alive &= ~bad
         keep = alive
         theta = np.where(keep[:, None], theta_new, theta)
@@ -212,6 +206,8 @@ def run_recursion(
         Px = np.where(keep[:, None, None], Px_next, Px)
         Pxt = np.where(keep[:, None, None], Pxt_next, Pxt)
         Mom = np.where(keep[:, None, None, None], Mom_next, Mom)
+        R = np.where(keep[:, None, None], R_next, R)
+        dR = np.where(keep[:, None, None, None], dR_next, dR)
     return _RunOutput(theta, Pt, score, loglik, diverged_at, reasons, traj_theta, traj_P)
 
 
@@ -228,37 +224,42 @@ def _safeguard(Px: FloatArray, Pxt: FloatArray, Pt: FloatArray) -> tuple[FloatAr
     return Pt, Pxt * factor[:, None, None]
 
 
-def _check(
-    theta: FloatArray, Pt: FloatArray, Px: FloatArray, sign_S: FloatArray
-) -> tuple[np.ndarray[Any, np.dtype[np.bool_]], list[str]]:
-    """Runs whose estimate diverged, with the reason."""
+def _indefinite(matrices: FloatArray) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """Which matrices of a stack have an eigenvalue below -1e-9 of their largest diagonal."""
+    scale = np.abs(np.einsum("mii->mi", matrices)).max(axis=1, initial=0.0)
+    return np.asarray(min_eigenvalues(matrices) < -1e-9 * np.maximum(scale, 1e-300))
+
+
+def _diverged(
+    theta: FloatArray,
+    Pt: FloatArray,
+    Px: FloatArray,
+    sign_S: FloatArray,
+    Q: FloatArray,
+    R: FloatArray,
+) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """Runs with NaN/inf, an indefinite ``P_theta``, ``Q(theta)`` or ``R(theta)``, or ``S``."""
     finite = np.all(np.isfinite(theta), axis=1) & np.all(np.isfinite(Pt), axis=(1, 2))
     finite &= np.all(np.isfinite(Px), axis=(1, 2))
-    pt_min = np.full(theta.shape[0], np.inf)
-    if theta.shape[1]:
-        safe = np.where(finite[:, None, None], Pt, 0.0)
-        pt_min = np.linalg.eigvalsh(safe)[:, 0]
-    scale = np.where(
-        finite,
-        np.abs(np.einsum("mii->mi", np.where(finite[:, None, None], Pt, 0.0))).max(
-            axis=1, initial=0.0
-        ),
-        1.0,
-    )
-    pt_bad = pt_min < -1e-9 * np.maximum(scale, 1e-300)
-    s_bad = sign_S <= 0
-    bad = ~finite | pt_bad | s_bad
-    why = [
-        "NaN or infinite values"
-        if not f
-        else f"P_theta lost positive semidefiniteness (smallest eigenvalue {m:.3g})"
-        if pb
-        else "innovation covariance not positive definite"
-        if sb
-        else ""
-        for f, pb, sb, m in zip(finite, pt_bad, s_bad, pt_min, strict=True)
-    ]
-    return bad, why
+    bad = ~finite | (sign_S <= 0)
+    for stack in (Pt, Q, R):
+        bad |= _indefinite(np.where(finite[:, None, None], stack, 0.0))
+    return np.asarray(bad)
+
+
+def _reason(
+    theta: FloatArray, Pt: FloatArray, Px: FloatArray, sign_S: float, Q: FloatArray, R: FloatArray
+) -> str:
+    """Why one run was flagged by :func:`_diverged`."""
+    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(Pt)) and np.all(np.isfinite(Px))):
+        return "NaN or infinite values"
+    if sign_S <= 0:
+        return "innovation covariance not positive definite"
+    for name, matrix in (("P_theta", Pt), ("Q(theta)", Q), ("R(theta)", R)):
+        smallest = float(min_eigenvalues(matrix[None])[0])
+        if _indefinite(matrix[None])[0]:
+            return f"{name} lost positive semidefiniteness (smallest eigenvalue {smallest:.3g})"
+    return "unknown"
 
 
 def _parametrisations(
