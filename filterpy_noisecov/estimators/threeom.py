@@ -2,9 +2,9 @@
 
 References
 ----------
-P. Wiberg, L. Powell, B. Ljungquist (Wiberg, Ljungquist & Powell), "An online
-parameter estimator for quick convergence and time-varying linear systems",
-IEEE Transactions on Automatic Control 45 (2000).
+P. Wiberg, L. Powell, B. Ljungquist, the third-order-moment parameter
+estimator, IEEE Transactions on Automatic Control (2000), as cited by the
+SYSID 2009 paper below.
 J. Duník, M. Šimandl, O. Straka, "Methods for estimating state and measurement
 noise covariance matrices: aspects and comparison", SYSID 2009 (why the plain
 EKF cannot identify Q).
