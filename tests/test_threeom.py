@@ -82,7 +82,7 @@ def test_frozen_recursion_equals_loglikelihood_sensitivities(parametrisation):
     assert np.isclose(out.loglik[0], loglik(theta), rtol=1e-12)
     h = 1e-5
     fd = np.array([(loglik(theta + h * e) - loglik(theta - h * e)) / (2 * h) for e in np.eye(k)])
-    assert np.allclose(out.score[0], fd, rtol=1e-7, atol=1e-8 * np.abs(fd).max())
+    assert np.allclose(out.score[0], fd, rtol=1e-8, atol=1e-8 * np.abs(fd).max())
 
 
 def test_plain_ekf_cannot_move_theta(seed_model):
