@@ -20,7 +20,10 @@ from ._result import (
     Trajectory,
 )
 from ._simulate import simulate
+from .adapters._common import TuningReport
+from .adapters.filterpy import Tuned, apply_tuning, tune, tune_from_innovations
 from .estimators.cm import (
+    cm_parameter_covariance,
     default_burn_in,
     default_n_lags,
     estimate_cm,
@@ -66,8 +69,12 @@ __all__ = [
     "SteadyStateGain",
     "ThreeOMEstimate",
     "Trajectory",
+    "Tuned",
+    "TuningReport",
     "UnstableFilterError",
     "__version__",
+    "apply_tuning",
+    "cm_parameter_covariance",
     "cramer_rao_bound",
     "default_burn_in",
     "default_n_lags",
@@ -80,4 +87,6 @@ __all__ = [
     "simulate",
     "steady_state_gain",
     "theoretical_autocovariance",
+    "tune",
+    "tune_from_innovations",
 ]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from types import MappingProxyType
 from typing import Any, ClassVar
 
@@ -196,6 +196,8 @@ class NoiseCovEstimate:
         """JSON-safe dictionary of every field (arrays as nested lists, NaN as None)."""
         data: dict[str, Any] = {}
         for f in fields(self):
+            if f.name == "structure":
+                continue  # described by parameter_names and options
             value = getattr(self, f.name)
             data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
         return dict(_jsonable(data))
@@ -227,6 +229,8 @@ class CMEstimate(NoiseCovEstimate):
     sample_autocovariance, fitted_autocovariance : ndarray
         ``(n_lags, p, p)`` (or batched) sample and fitted autocovariances.
     identifiability : IdentifiabilityReport
+    structure : ResolvedStructure
+        The parametrisation of ``Q`` and ``R`` that was fitted.
     """
 
     Q_unconstrained: FloatArray
@@ -241,6 +245,7 @@ class CMEstimate(NoiseCovEstimate):
     sample_autocovariance: FloatArray
     fitted_autocovariance: FloatArray
     identifiability: IdentifiabilityReport
+    structure: Any = field(repr=False)
 
     _array_fields: ClassVar[tuple[str, ...]] = (
         "Q_unconstrained",

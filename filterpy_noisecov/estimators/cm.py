@@ -96,15 +96,22 @@ def default_n_lags(model: LinearModel) -> int:
     return max(2, (model.n_states if nu is None else nu) + 1)
 
 
-def burn_in_for(closed_loop: FloatArray, n_samples: int) -> int:
-    """Smallest ``b`` with ``||closed_loop^b||_2 <= 0.01``, capped at 10 % of ``n_samples``."""
-    cap = int(BURN_IN_MAX_FRACTION * n_samples)
+def burn_in_for(
+    closed_loop: FloatArray,
+    n_samples: int,
+    *,
+    decay: float = BURN_IN_DECAY,
+    cap: int | None = None,
+) -> int:
+    """Smallest ``b`` with ``||closed_loop^b||_2 <= decay``, capped at 10 % of ``n_samples``
+    (or at ``cap``)."""
+    limit = int(BURN_IN_MAX_FRACTION * n_samples) if cap is None else cap
     power = np.eye(closed_loop.shape[0])
-    for b in range(cap + 1):
-        if np.linalg.norm(power, 2) <= BURN_IN_DECAY:
+    for b in range(limit + 1):
+        if np.linalg.norm(power, 2) <= decay:
             return b
         power = power @ closed_loop
-    return cap
+    return limit
 
 
 def default_burn_in(model: LinearModel, filter_gain: ArrayLike, n_samples: int) -> int:
@@ -562,4 +569,71 @@ def solve_cm(
         sample_autocovariance=pick(C),
         fitted_autocovariance=pick(fitted),
         identifiability=design.identifiability,
+        structure=design.structure,
     )
+
+
+def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatArray:
+    """Asymptotic covariance of the CM parameters ``theta`` (unconstrained least squares).
+
+    ``Cov(theta) = A^+ Cov(b_hat) A^+T`` with ``Cov(b_hat)`` from Bartlett's
+    formula for sample autocovariances of a Gaussian stationary sequence,
+
+        Cov(C_i[a,b], C_j[c,d]) ~ 1/N_d sum_m (C[m+i-j][a,c] C[m][b,d] + C[m+i][a,d] C[m-j][b,c]),
+
+    evaluated at the model autocovariances of the estimate itself (``Q``, ``R``
+    of ``estimate``), so no extra data are needed. The square roots of the
+    diagonal are the standard errors that :func:`filterpy_noisecov.tune` uses
+    to decide when re-estimation has stopped changing anything.
+
+    Parameters
+    ----------
+    model : LinearModel
+        The model the estimate was computed for.
+    estimate : CMEstimate
+        A single-log estimate (for a batch, pass ``estimate`` of one run).
+
+    Returns
+    -------
+    (k, k) ndarray
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import LinearModel, simulate, estimate_cm, cm_parameter_covariance
+    >>> model = LinearModel([[0.9]], [[1.0]])
+    >>> est = estimate_cm(model, simulate(model, 0.5, 1.0, 401, rng=1), filter_gain=[[0.2]])
+    >>> np.sqrt(np.diag(cm_parameter_covariance(model, est))).round(2)  # Monte Carlo: 0.10, 0.12
+    array([0.1 , 0.12])
+    """
+    if estimate.batched:
+        raise DimensionError(
+            "cm_parameter_covariance takes a single-log estimate; loop over the runs of a batch."
+        )
+    design = cm_design(model, estimate.filter_gain, estimate.n_lags, estimate.structure)
+    lags = estimate.n_lags
+    tail = burn_in_for(closed_loop_matrix(model, estimate.filter_gain), 0, decay=1e-6, cap=2000)
+    reach = tail + lags
+    mapping = AutocovarianceMap(model, estimate.filter_gain, reach + 1)
+    Q = project_psd(np.asarray(estimate.Q))
+    R = project_psd(np.asarray(estimate.R))
+    C_Q, C_R = mapping(Q[None], R[None])
+    C = C_Q[0] + C_R[0]  # lags 0 .. reach
+    ext = np.concatenate([np.swapaxes(C[:0:-1], 1, 2), C])  # lags -reach .. reach
+
+    def at(offset: int) -> FloatArray:
+        start = reach + offset - tail
+        return ext[start : start + 2 * tail + 1]
+
+    p = model.n_outputs
+    cov_b = np.empty((lags, p * p, lags, p * p))
+    for i in range(lags):
+        for j in range(lags):
+            block = np.einsum("mac,mbd->abcd", at(i - j), at(0)) + np.einsum(
+                "mad,mbc->abcd", at(i), at(-j)
+            )
+            cov_b[i, :, j, :] = block.reshape(p * p, p * p)
+    cov_b = cov_b.reshape(lags * p * p, lags * p * p) / max(estimate.n_used, 1)
+    pinv = np.linalg.pinv(design.matrix)
+    cov = pinv @ cov_b @ pinv.T
+    return np.asarray(0.5 * (cov + cov.T))

@@ -1,0 +1,1 @@
+"""Adapters for filterpy filters and python-control systems (the only modules importing them)."""

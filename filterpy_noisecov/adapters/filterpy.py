@@ -1,0 +1,445 @@
+"""Tune a filterpy ``KalmanFilter`` (or anything with its attributes) from logged data.
+
+Only attributes are read (``F, H, Q, R, B, M, x, P, dim_x, dim_z, alpha``), so
+the maintained fork ``bayesian-filters`` works too. The caller's filter is
+never modified: :func:`tune` returns a tuned deep copy, and
+:func:`apply_tuning` is the explicit in-place alternative.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .._autocovariance import lagged_products
+from .._linalg import FloatArray, project_psd
+from .._model import CovarianceStructure, LinearModel, NoiseStructure, StructureSpec
+from .._result import NoiseCovEstimate
+from .._validation import as_float_array
+from ..estimators.cm import (
+    cm_parameter_covariance,
+    default_n_lags,
+    estimate_cm_from_autocovariance,
+)
+from ..estimators.threeom import estimate_threeom
+from ..exceptions import DataError, DimensionError, IdentifiabilityError, ModelError
+from ._common import TuningReport, diagnose, gain_for, refine_cm
+
+QStructure = Literal["full", "diagonal", "scale", "factor"]
+
+__all__ = ["Tuned", "apply_tuning", "model_from_filter", "tune", "tune_from_innovations"]
+
+
+class Tuned(NamedTuple):
+    """``(filter, estimate)``: the tuned copy of the filter and the tuning report."""
+
+    filter: Any
+    estimate: TuningReport
+
+
+class _FilterModel(NamedTuple):
+    model: LinearModel
+    structure: NoiseStructure
+    noise_input: FloatArray  # G: filter Q = G Qw G^T
+    q_scale_basis: bool
+
+
+def _matrix_attr(kf: Any, name: str, shape: tuple[int, int]) -> FloatArray:
+    value = getattr(kf, name, None)
+    if value is None:
+        raise DimensionError(
+            f"the filter has no attribute {name}; expected a filterpy KalmanFilter."
+        )
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2:
+        raise DimensionError(
+            f"kf.{name} has {arr.ndim} dimension(s) (value {arr!r}) but must be a 2-D {shape} "
+            f"array: filterpy adds a scalar {name} to every entry, so set "
+            f"kf.{name} = np.eye({shape[0]}) * value."
+        )
+    if arr.shape != shape:
+        raise DimensionError(f"kf.{name} has shape {arr.shape} but should be {shape}.")
+    if not np.all(np.isfinite(arr)):
+        raise DimensionError(f"kf.{name} contains NaN or infinite values.")
+    return arr
+
+
+def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full") -> _FilterModel:
+    """The :class:`LinearModel` and noise structure a filterpy filter describes.
+
+    ``q_structure``: ``"full"`` or ``"diagonal"`` (Q in state coordinates),
+    ``"scale"`` (Q = c * kf.Q, one parameter: the ``var`` of
+    ``Q_discrete_white_noise``), ``"factor"`` (Q = G Qw G^T on the range of
+    ``kf.Q`` with a full ``Qw``), or any :class:`NoiseStructure` spec for Q.
+    """
+    alpha = float(getattr(kf, "alpha", 1.0))
+    if alpha != 1.0:
+        raise ModelError(
+            f"kf.alpha = {alpha} (a fading-memory filter) changes the model the noise covariances "
+            "describe; set kf.alpha = 1 to tune Q and R."
+        )
+    dim_x, dim_z = int(kf.dim_x), int(kf.dim_z)
+    F = _matrix_attr(kf, "F", (dim_x, dim_x))
+    H = _matrix_attr(kf, "H", (dim_z, dim_x))
+    Q = _matrix_attr(kf, "Q", (dim_x, dim_x))
+    _matrix_attr(kf, "R", (dim_z, dim_z))
+    M = getattr(kf, "M", None)
+    if M is not None and np.any(np.asarray(M, dtype=float)):
+        raise ModelError(
+            "kf.M (cross covariance E[w[k-1] v[k]^T]) is nonzero; correlated process and "
+            "measurement noise is not supported yet: set kf.M to zeros."
+        )
+    B = getattr(kf, "B", None)
+    B_arr = None if B is None else np.asarray(B, dtype=np.float64)
+    if B_arr is not None and (B_arr.ndim != 2 or B_arr.shape[0] != dim_x):
+        raise DimensionError(f"kf.B has shape {B_arr.shape} but should be ({dim_x}, dim_u).")
+    if q_structure in ("scale", "factor"):
+        w, v = np.linalg.eigh(0.5 * (Q + Q.T))
+        keep = w > 1e-12 * max(float(w.max()), 0.0)
+        if not np.any(keep):
+            raise ModelError(
+                f"q_structure={q_structure!r} needs a nonzero kf.Q to take its shape from."
+            )
+        G = v[:, keep] * np.sqrt(w[keep])
+        r = G.shape[1]
+        q_spec: StructureSpec = (
+            CovarianceStructure.from_basis(np.eye(r)[None], "Q")
+            if q_structure == "scale"
+            else "full"
+        )
+        model = LinearModel(F, H, G=G, B=B_arr)
+        return _FilterModel(model, NoiseStructure(Q=q_spec), G, q_structure == "scale")
+    model = LinearModel(F, H, B=B_arr)
+    return _FilterModel(model, NoiseStructure(Q=q_structure), np.eye(dim_x), False)
+
+
+def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
+    """``(N, dim)`` array from an array, a list of ``(dim, 1)`` columns or a filterpy ``Saver``."""
+    if hasattr(zs, "z") and not isinstance(zs, np.ndarray):
+        zs = zs.z  # a filterpy Saver
+        name = f"{name}.z"
+    if isinstance(zs, np.ndarray) and zs.dtype != object:
+        arr = as_float_array(zs, name)
+    else:
+        rows = []
+        for k, item in enumerate(zs):
+            if item is None or (
+                isinstance(item, np.ndarray)
+                and item.dtype == object
+                and any(v is None for v in item.ravel())
+            ):
+                raise DataError(
+                    f"{name}[{k}] is None (a missing measurement); missing steps are not supported "
+                    f"yet: tune on a gap-free stretch, e.g. {name}[:{k}]."
+                )
+            rows.append(np.asarray(item, dtype=np.float64).reshape(-1))
+        arr = np.array(rows, dtype=np.float64) if rows else np.zeros((0, dim))
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim == 1 and dim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise DimensionError(
+            f"{name} has shape {arr.shape} but should be (n_samples, {dim}) (or a list of "
+            f"({dim}, 1) columns)."
+        )
+    if not np.all(np.isfinite(arr)):
+        k = int(np.nonzero(~np.all(np.isfinite(arr), axis=1))[0][0])
+        raise DataError(
+            f"{name} has NaN or infinite values (first at step {k}); missing steps are not "
+            "supported yet."
+        )
+    return arr
+
+
+def _to_filter_q(fm: _FilterModel, Qw: FloatArray) -> FloatArray:
+    return np.asarray(project_psd(fm.noise_input @ Qw @ fm.noise_input.T))
+
+
+def _identifiability_advice(exc: IdentifiabilityError) -> IdentifiabilityError:
+    return IdentifiabilityError(
+        f"{exc} For a filter, q_structure='diagonal', 'scale' (Q = c * kf.Q, e.g. the var of "
+        "Q_discrete_white_noise) or 'factor' (Q on the range of kf.Q) estimates fewer parameters."
+    )
+
+
+def tune(
+    kf: Any,
+    zs: Any,
+    *,
+    us: ArrayLike | Sequence[Any] | None = None,
+    method: Literal["cm", "threeom"] = "cm",
+    q_structure: QStructure | StructureSpec = "full",
+    r_structure: StructureSpec = "full",
+    max_iterations: int = 5,
+    tolerance: float = 0.25,
+    n_lags: int | None = None,
+    burn_in: int | None = None,
+    constraint: Literal["psd", "none"] = "psd",
+) -> Tuned:
+    """Estimate Q and R from a measurement log and return a tuned copy of the filter.
+
+    The filter's own F, H, B describe the model and its current Q, R give
+    the starting gain. With ``method="cm"`` the estimate is refined: after
+    each pass the steady-state gain of the (PSD-projected) estimate is used
+    for the next, until no parameter changes by more than ``tolerance``
+    times its standard error (a far-off starting filter makes the first pass
+    unbiased but noisy). The copy gets the new ``Q`` and ``R`` (2-D float,
+    symmetric, PSD) and the steady-state filter gain in ``K``; ``x``, ``P``
+    and ``M`` are left as they were.
+
+    Parameters
+    ----------
+    kf : filterpy.kalman.KalmanFilter
+        Or any object with its attributes; never modified.
+    zs : (N, dim_z) array, list of (dim_z, 1) columns, or filterpy Saver
+        Measurements, one per ``predict``/``update`` cycle, starting at the
+        filter's current prior ``kf.x``.
+    us : (N, dim_u) array_like or list, optional
+        Control inputs (``predict(u)``), required when ``kf.B`` is set.
+    method : {"cm", "threeom"}
+        Correlation method (refined, default) or 3-OM (one recursive pass
+        from ``kf.Q``, ``kf.R``, ``kf.x``, ``kf.P``).
+    q_structure : {"full", "diagonal", "scale", "factor"} or structure spec
+        What of Q is estimated; ``"scale"`` estimates a single factor on
+        ``kf.Q`` (the ``var`` of ``Q_discrete_white_noise``).
+    r_structure : structure spec
+        ``"full"``, ``"diagonal"``, or a NaN pattern.
+    max_iterations : int, default 5
+        Most CM passes.
+    tolerance : float, default 0.25
+        Stop when every parameter moved less than this many standard errors.
+    n_lags, burn_in, constraint
+        As in :func:`filterpy_noisecov.estimate_cm`.
+
+    Returns
+    -------
+    Tuned
+        ``(filter, estimate)``: the tuned copy and the :class:`TuningReport`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy.kalman import KalmanFilter
+    >>> from filterpy.common import Q_discrete_white_noise
+    >>> from filterpy_noisecov import LinearModel, simulate, tune
+    >>> kf = KalmanFilter(dim_x=2, dim_z=1)
+    >>> kf.F = np.array([[1.0, 1.0], [0.0, 1.0]]); kf.H = np.array([[1.0, 0.0]])
+    >>> kf.Q = Q_discrete_white_noise(2, dt=1.0, var=10.0); kf.R = np.array([[0.1]])
+    >>> truth = LinearModel(kf.F, kf.H, G=[[0.5], [1.0]])       # var 0.05, R = 1
+    >>> zs = simulate(truth, [[0.05]], [[1.0]], 20_000, rng=1)
+    >>> tuned, report = tune(kf, zs, q_structure="scale")
+    >>> round(10.0 * report.q_scale, 2), round(float(tuned.R[0, 0]), 1)  # var, R
+    (0.05, 1.0)
+    >>> float(kf.R[0, 0])  # the original filter is untouched
+    0.1
+    """
+    fm = model_from_filter(kf, q_structure)
+    model = fm.model
+    z = as_measurement_log(zs, model.n_outputs)
+    u = None
+    if us is not None or model.n_inputs:
+        if us is None:
+            raise DimensionError(
+                f"kf.B is set ({model.n_inputs} control input(s)) but us is None; pass the "
+                f"controls of every step, shape ({z.shape[0]}, {model.n_inputs})."
+            )
+        if not model.n_inputs:
+            raise DimensionError("us was given but kf.B is None; set kf.B or drop us.")
+        u = as_measurement_log(us, model.n_inputs, "us")
+        if u.shape[0] != z.shape[0]:
+            raise DimensionError(f"us has {u.shape[0]} steps but zs has {z.shape[0]}.")
+    x0 = np.asarray(kf.x, dtype=np.float64).reshape(-1)
+    Q_old = np.asarray(kf.Q, dtype=np.float64)
+    R_old = np.asarray(kf.R, dtype=np.float64)
+    structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
+    Qw_old = (
+        np.eye(fm.noise_input.shape[1])
+        if fm.noise_input.shape[1] != model.n_states or q_structure in ("scale", "factor")
+        else Q_old
+    )
+    est: NoiseCovEstimate
+    if method == "cm":
+        try:
+            start = gain_for(model, Qw_old, R_old)
+            refined = refine_cm(
+                model,
+                z,
+                start,
+                inputs=u,
+                x0=x0,
+                structure=structure,
+                max_iterations=max_iterations,
+                tolerance=tolerance,
+                n_lags=n_lags,
+                burn_in=burn_in,
+                constraint=constraint,
+            )
+        except IdentifiabilityError as exc:
+            raise _identifiability_advice(exc) from exc
+        est = refined.estimate
+        iterations, converged, se = refined.iterations, refined.converged, refined.standard_errors
+    elif method == "threeom":
+        recursive = estimate_threeom(
+            model,
+            z,
+            Q0=Qw_old,
+            R0=R_old,
+            x0=x0,
+            P0=np.asarray(kf.P, dtype=np.float64),
+            inputs=u,
+            structure=structure,
+        )
+        est = recursive
+        iterations, converged = 1, not bool(recursive.diverged)
+        se = np.asarray(recursive.theta_standard_errors)
+    else:
+        raise ModelError(f"method must be 'cm' or 'threeom', got {method!r}.")
+    Q_new = _to_filter_q(fm, np.asarray(est.Q))
+    R_new = np.asarray(project_psd(np.asarray(est.R)))
+    q_scale = float(np.asarray(est.theta)[0]) if fm.q_scale_basis else None
+    gain = gain_for(model, project_psd(np.asarray(est.Q)), R_new)
+    report = TuningReport(
+        Q=Q_new,
+        R=R_new,
+        filter_gain=gain.filter_gain,
+        predictor_gain=gain.predictor_gain,
+        prior_covariance=gain.prior_covariance,
+        estimate=est,
+        iterations=iterations,
+        converged=converged,
+        standard_errors=se,
+        before=diagnose(model, z, Qw_old, R_old, inputs=u, x0=x0),
+        after=diagnose(model, z, np.asarray(est.Q), R_new, inputs=u, x0=x0),
+        q_scale=q_scale,
+    )
+    tuned = copy.deepcopy(kf)
+    apply_tuning(tuned, report)
+    return Tuned(tuned, report)
+
+
+def apply_tuning(kf: Any, report: TuningReport) -> None:
+    """Write a tuning result into ``kf`` **in place**: ``Q``, ``R`` and the steady-state ``K``.
+
+    Values are 2-D float arrays, symmetric and PSD, shaped like the filter's
+    own; ``M`` is left alone (never a same-time cross covariance).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy.kalman import KalmanFilter
+    >>> from filterpy_noisecov import LinearModel, simulate, tune, apply_tuning
+    >>> kf = KalmanFilter(dim_x=1, dim_z=1)
+    >>> kf.F = np.array([[0.9]]); kf.H = np.array([[1.0]]); kf.Q = np.eye(1); kf.R = np.eye(1)
+    >>> _, report = tune(kf, simulate(LinearModel(kf.F, kf.H), 0.5, 1.0, 5000, rng=0))
+    >>> apply_tuning(kf, report)
+    >>> kf.Q.shape, kf.Q.dtype, bool(kf.Q[0, 0] < 0.7)
+    ((1, 1), dtype('float64'), True)
+    """
+    dim_x, dim_z = int(kf.dim_x), int(kf.dim_z)
+    if report.Q.shape != (dim_x, dim_x) or report.R.shape != (dim_z, dim_z):
+        raise DimensionError(
+            f"the report is for Q {report.Q.shape} and R {report.R.shape} but the filter has "
+            f"dim_x = {dim_x}, dim_z = {dim_z}."
+        )
+    kf.Q = np.array(0.5 * (report.Q + report.Q.T), dtype=np.float64)
+    kf.R = np.array(0.5 * (report.R + report.R.T), dtype=np.float64)
+    kf.K = np.array(report.filter_gain, dtype=np.float64)
+
+
+def tune_from_innovations(
+    kf: Any,
+    innovations: Any,
+    *,
+    filter_gain: ArrayLike | None = None,
+    q_structure: QStructure | StructureSpec = "full",
+    r_structure: StructureSpec = "full",
+    n_lags: int | None = None,
+    burn_in: int = 0,
+    constraint: Literal["psd", "none"] = "psd",
+) -> Tuned:
+    """Tune from logged innovations of a fixed-gain filter, without re-running it.
+
+    For users who logged ``kf.y`` (e.g. a Saver's ``y``) while running
+    ``update_steadystate`` with a fixed gain. A single CM pass (the gain cannot
+    be changed after the fact).
+
+    Parameters
+    ----------
+    kf : filterpy.kalman.KalmanFilter
+        Supplies F, H and the structure; never modified.
+    innovations : (N, dim_z) array, list of columns, or a Saver (its ``y``)
+    filter_gain : (dim_x, dim_z) array_like, optional
+        The filter-form gain that produced the innovations (default ``kf.K``).
+    q_structure, r_structure, n_lags, constraint
+        As in :func:`tune`.
+    burn_in : int, default 0
+        Innovations dropped at the start.
+
+    Returns
+    -------
+    Tuned
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy.kalman import KalmanFilter
+    >>> from filterpy_noisecov import LinearModel, simulate, innovations, tune_from_innovations
+    >>> kf = KalmanFilter(dim_x=1, dim_z=1)
+    >>> kf.F = np.array([[0.9]]); kf.H = np.array([[1.0]]); kf.K = np.array([[0.2]])
+    >>> model = LinearModel(kf.F, kf.H)
+    >>> ys = innovations(model, simulate(model, 0.5, 1.0, 50_000, rng=2), filter_gain=kf.K)
+    >>> _, report = tune_from_innovations(kf, ys)
+    >>> round(float(report.Q[0, 0]), 1), round(float(report.R[0, 0]), 1)
+    (0.5, 1.0)
+    """
+    fm = model_from_filter(kf, q_structure)
+    model = fm.model
+    source = (
+        innovations.y
+        if hasattr(innovations, "y") and not isinstance(innovations, np.ndarray)
+        else innovations
+    )
+    e = as_measurement_log(source, model.n_outputs, "innovations")
+    L = np.asarray(kf.K if filter_gain is None else filter_gain, dtype=np.float64)
+    lags = default_n_lags(model) if n_lags is None else n_lags
+    kept = e[burn_in:]
+    if kept.shape[0] < 2 * lags:
+        raise DataError(f"{kept.shape[0]} innovations are too few for n_lags = {lags}.")
+    C = lagged_products(kept, lags)
+    structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
+    try:
+        est = estimate_cm_from_autocovariance(
+            model,
+            C,
+            filter_gain=L,
+            structure=structure,
+            constraint=constraint,
+            n_used=kept.shape[0],
+        )
+    except IdentifiabilityError as exc:
+        raise _identifiability_advice(exc) from exc
+    se = np.sqrt(np.maximum(np.diag(cm_parameter_covariance(model, est)), 0.0))
+    R_new = np.asarray(project_psd(np.asarray(est.R)))
+    gain = gain_for(model, project_psd(np.asarray(est.Q)), R_new)
+    report = TuningReport(
+        Q=_to_filter_q(fm, np.asarray(est.Q)),
+        R=R_new,
+        filter_gain=gain.filter_gain,
+        predictor_gain=gain.predictor_gain,
+        prior_covariance=gain.prior_covariance,
+        estimate=est,
+        iterations=1,
+        converged=True,
+        standard_errors=se,
+        before=None,
+        after=None,
+        q_scale=float(np.asarray(est.theta)[0]) if fm.q_scale_basis else None,
+    )
+    tuned = copy.deepcopy(kf)
+    apply_tuning(tuned, report)
+    return Tuned(tuned, report)
