@@ -21,6 +21,7 @@ from ._result import (
 )
 from ._simulate import simulate
 from .adapters._common import TuningReport
+from .adapters.control import StateSpaceEstimate, estimate_statespace
 from .adapters.filterpy import Tuned, apply_tuning, tune, tune_from_innovations
 from .estimators.cm import (
     cm_parameter_covariance,
@@ -66,6 +67,7 @@ __all__ = [
     "NoiseCovEstimate",
     "NoiseCovWarning",
     "NoiseStructure",
+    "StateSpaceEstimate",
     "SteadyStateGain",
     "ThreeOMEstimate",
     "Trajectory",
@@ -81,6 +83,7 @@ __all__ = [
     "estimate",
     "estimate_cm",
     "estimate_cm_from_autocovariance",
+    "estimate_statespace",
     "estimate_threeom",
     "innovations",
     "sample_autocovariance",

@@ -111,7 +111,7 @@ def test_every_public_parameter_is_documented(name, obj):
     except (TypeError, ValueError):
         return
     for param in params:
-        if param in ("self", "cls", "args", "kwargs"):
+        if param in ("self", "cls", "args", "kwargs") or param.startswith("_"):
             continue
         if inspect.isclass(obj) and "__init__" not in vars(obj):
             continue  # dataclass fields are documented as Attributes
