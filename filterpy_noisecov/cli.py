@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from . import __version__
 
 EPILOG = """examples:
+  noisecov estimate model.json data.csv                 Q and R by the refined CM
+  noisecov estimate model.npz data.npz --json est.json  also write the result as JSON
   noisecov demo                 reproduce the SYSID 2009 table (10^4 runs)
   noisecov demo --runs 1000     a quicker, noisier reproduction
   noisecov demo --json out.json also write the numbers as JSON
@@ -54,7 +56,90 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", metavar="FILE", help="write the results as JSON to FILE ('-' = stdout)"
     )
     demo.add_argument("--figure", metavar="PNG", help="also draw the slide-17 figure into PNG")
+    est = sub.add_parser(
+        "estimate",
+        help="estimate Q and R of a model file from a data file",
+        description="Estimate Q and R. MODEL: JSON or NPZ with F, H and optional G, B, D, dt, "
+        "Q0, R0 (starting guesses, identity by default) or filter_gain (one CM pass with that "
+        "gain). DATA: CSV (output columns, then known-input columns; optional header), NPY "
+        "(outputs) or NPZ (z, optional u), time-first.",
+    )
+    est.add_argument("model", help="model file (.json or .npz)")
+    est.add_argument("data", help="data file (.csv, .npy or .npz)")
+    est.add_argument("--method", choices=("cm", "threeom"), default="cm", help="estimator (cm)")
+    est.add_argument(
+        "--q-structure", default="full", choices=("full", "diagonal"), help="Q structure"
+    )
+    est.add_argument(
+        "--r-structure", default="full", choices=("full", "diagonal"), help="R structure"
+    )
+    est.add_argument(
+        "--json", metavar="FILE", help="write the result as JSON to FILE ('-' = stdout)"
+    )
     return parser
+
+
+def _estimate_command(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ._files import read_data, read_model
+    from ._innovations import steady_state_gain
+    from ._model import NoiseStructure
+    from .adapters._common import refine_cm
+    from .estimators.cm import estimate_cm
+    from .estimators.threeom import estimate_threeom
+    from .exceptions import NoiseCovError
+
+    try:
+        model, extras = read_model(args.model)
+        z, u = read_data(args.data, model)
+        structure = NoiseStructure(Q=args.q_structure, R=args.r_structure)
+        Q0 = extras.get("Q0", np.eye(model.n_noise))
+        R0 = extras.get("R0", np.eye(model.n_outputs))
+        payload: dict[str, object]
+        if args.method == "threeom":
+            result = estimate_threeom(model, z, Q0=Q0, R0=R0, inputs=u, structure=structure)
+            text, payload = result.summary(), result.to_dict()
+        elif "filter_gain" in extras:
+            result_cm = estimate_cm(
+                model, z, filter_gain=extras["filter_gain"], inputs=u, structure=structure
+            )
+            text, payload = result_cm.summary(), result_cm.to_dict()
+        else:
+            refined = refine_cm(
+                model,
+                z,
+                steady_state_gain(model, Q0, R0),
+                inputs=u,
+                x0=None,
+                structure=structure,
+                max_iterations=5,
+                tolerance=0.25,
+                n_lags=None,
+                burn_in=None,
+                constraint="psd",
+            )
+            text = refined.estimate.summary() + f"\n  refinement: {refined.iterations} pass(es)"
+            payload = refined.estimate.to_dict() | {
+                "iterations": refined.iterations,
+                "standard_errors": refined.standard_errors.tolist(),
+            }
+    except NoiseCovError as exc:
+        print(f"noisecov: {exc}", file=sys.stderr)
+        return 2
+    if args.json == "-":
+        json.dump(payload, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    print(text)
+    if args.json:
+        try:
+            with open(args.json, "w", encoding="utf-8") as handle:
+                json.dump(payload, handle, indent=2)
+        except OSError as exc:
+            print(f"noisecov: cannot write {args.json}: {exc}", file=sys.stderr)
+            return 2
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -64,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if args.command == "estimate":
+        return _estimate_command(args)
     if args.command == "demo":
         from ._demo import format_seed_table, plot_slide17, run_seed_experiment
 

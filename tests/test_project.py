@@ -122,3 +122,50 @@ def test_public_functions_have_examples():
     for name, obj in _public_callables():
         if inspect.isfunction(obj):
             assert "Examples" in (inspect.getdoc(obj) or ""), f"{name} has no Examples section"
+
+
+def test_cli_estimate_from_files(tmp_path, capsys):
+    import numpy as np
+
+    from filterpy_noisecov import LinearModel, simulate
+
+    z = simulate(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0, 20_000, rng=1)
+    model = tmp_path / "model.json"
+    model.write_text(json.dumps({"F": [[0.9]], "H": [[1.0]], "Q0": [[1.0]], "R0": [[1.0]]}))
+    data = tmp_path / "data.csv"
+    np.savetxt(data, z, delimiter=",", header="z0", comments="")
+    out = tmp_path / "est.json"
+    assert main(["estimate", str(model), str(data), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    se = result["standard_errors"]
+    assert abs(result["Q"][0][0] - 0.5) < 4 * se[0] and abs(result["R"][0][0] - 1.0) < 4 * se[1]
+    npz = tmp_path / "data.npz"
+    np.savez(npz, z=z)
+    assert main(["estimate", str(model), str(npz), "--method", "threeom"]) == 0
+    assert "threeom" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("model_text", "data_name", "message"),
+    [
+        ("not json", "data.csv", "cannot read .* as JSON"),
+        ('{"F": [[0.9]]}', "data.csv", "must define F and H"),
+        ('{"F": [[0.9]], "H": [[1.0]], "X": 1}', "data.csv", r"unknown key\(s\) \['X'\]"),
+        ('{"F": [[0.9]], "H": [[1.0, 2.0]]}', "data.csv", r"H has shape \(1, 2\)"),
+        ('{"F": [[0.9]], "H": [[1.0]]}', "missing.csv", "does not exist"),
+        ('{"F": [[0.9]], "H": [[1.0]]}', "data.txt", r"must end in .csv, .npy or .npz"),
+        ('{"F": [[0.9]], "H": [[1.0]]}', "pickled.npy", "without pickle"),
+    ],
+)
+def test_cli_estimate_bad_files_exit_2(tmp_path, capsys, model_text, data_name, message):
+    import numpy as np
+
+    model = tmp_path / "model.json"
+    model.write_text(model_text)
+    (tmp_path / "data.csv").write_text("z\n1.0\n2.0\n")
+    (tmp_path / "data.txt").write_text("1.0\n")
+    np.save(tmp_path / "pickled.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    assert main(["estimate", str(model), str(tmp_path / data_name)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("noisecov: ") and len(err.strip().splitlines()) == 1
+    assert re.search(message, err)

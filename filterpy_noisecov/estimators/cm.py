@@ -602,9 +602,10 @@ def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatAr
     >>> import numpy as np
     >>> from filterpy_noisecov import LinearModel, simulate, estimate_cm, cm_parameter_covariance
     >>> model = LinearModel([[0.9]], [[1.0]])
-    >>> est = estimate_cm(model, simulate(model, 0.5, 1.0, 401, rng=1), filter_gain=[[0.2]])
-    >>> np.sqrt(np.diag(cm_parameter_covariance(model, est))).round(2)  # Monte Carlo: 0.10, 0.12
-    array([0.1 , 0.12])
+    >>> est = estimate_cm(model, simulate(model, 0.5, 1.0, 40_100, rng=1), filter_gain=[[0.2]])
+    >>> se = np.sqrt(np.diag(cm_parameter_covariance(model, est)))
+    >>> (se * np.sqrt(40_100 / 401)).round(2)  # scaled to N = 401; Monte Carlo there: 0.097, 0.121
+    array([0.09, 0.12])
     """
     if estimate.batched:
         raise DimensionError(
