@@ -83,7 +83,6 @@ def _estimate_command(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ._files import read_data, read_model
-    from ._innovations import steady_state_gain
     from ._model import NoiseStructure
     from .adapters._common import refine_cm
     from .estimators.cm import estimate_cm
@@ -109,7 +108,7 @@ def _estimate_command(args: argparse.Namespace) -> int:
             refined = refine_cm(
                 model,
                 z,
-                steady_state_gain(model, Q0, R0),
+                (Q0, R0),
                 inputs=u,
                 x0=None,
                 structure=structure,

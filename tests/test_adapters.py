@@ -402,3 +402,67 @@ def test_whiteness_rejects_coloured_noise():
     e = rng.standard_normal((4000, 1))
     coloured = e + 0.3 * np.roll(e, 1, axis=0)
     assert whiteness(e).white and not whiteness(coloured).white
+
+
+def test_more_adapter_error_paths(two_state_logs, plant, tmp_path):
+    F, H, Q, R, z = two_state_logs
+    kf = make_filter(F, H, Q, R)
+    with pytest.raises(DataError, match="innovations are too few for n_lags"):
+        tune_from_innovations(kf, z[:3], filter_gain=np.zeros((2, 2)))
+
+    class NotAFilter:
+        dim_x, dim_z = 2, 2
+
+    incomplete = NotAFilter()
+    incomplete.F = F
+    with pytest.raises(DimensionError, match="the filter has no attribute H"):
+        tune(incomplete, z)
+    kf_b = make_filter(F, H, Q, R, B=np.ones((2, 1)))
+    with pytest.raises(DimensionError, match="us has 10 steps but zs has 1000"):
+        tune(kf_b, z[:1000], us=np.ones((10, 1)))
+    sys = control.ss([[-1.0]], [[1.0]], [[1.0]], 0)
+    with pytest.raises(ModelError, match="method='threeom' needs a discrete system"):
+        estimate_statespace(sys, np.zeros((200, 1)), dt=0.1, method="threeom")
+
+
+def test_logged_innovations_from_a_saver(two_state_logs):
+    F, H, Q, R, z = two_state_logs
+    model = LinearModel(F, H)
+    kf = make_filter(F, H, Q, R)
+    kf.K = steady_state_gain(model, Q, R).filter_gain
+    saver = Saver(kf)
+    for zk in z[:3000]:  # a real filterpy run with the fixed gain, recorded by a Saver
+        kf.update_steadystate(zk)
+        saver.save()
+        kf.predict_steadystate()
+    kf2 = make_filter(F, H, Q, R)
+    kf2.K = kf.K.copy()
+    _, report = tune_from_innovations(kf2, saver)
+    direct = estimate(model, z[:3000], filter_gain=kf.K, burn_in=0)
+    assert np.allclose(report.estimate.Q, direct.Q, rtol=1e-10)
+
+
+def test_tuning_figure_is_written(two_state_logs, tmp_path):
+    F, H, Q, R, z = two_state_logs
+    _, report = tune(make_filter(F, H, 10 * Q, R / 10), z[:5000])
+    path = tmp_path / "acf.png"
+    report.plot_autocorrelation(str(path))
+    assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size > 5000
+    assert report.to_dict()["after"]["white"] in (True, False)
+
+
+def test_refinement_survives_a_first_pass_that_projects_q_to_zero():
+    """A far-off filter's first CM pass can give a negative Q scale (PSD: zero), whose
+    gain would be open loop on this unstable tracker; the refined answer is still
+    within 4 standard errors of the truth."""
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.F = np.array([[1.0, 0.1], [0.0, 1.0]])
+    kf.H = np.array([[1.0, 0.0]])
+    kf.Q = Q_discrete_white_noise(dim=2, dt=0.1, var=20.0)  # truth var 2
+    kf.R = np.array([[0.05]])  # truth 0.5
+    zs = simulate(LinearModel(kf.F, kf.H, G=[[0.005], [0.1]]), [[2.0]], [[0.5]], 20_000, rng=4)
+    _, report = tune(kf, zs, q_structure="scale")
+    first = report.estimate  # the last pass; the first is in the report's history
+    assert first.method == "cm" and report.iterations > 1
+    assert abs(20.0 * report.q_scale - 2.0) < 4 * 20.0 * report.standard_errors[0]
+    assert abs(report.R[0, 0] - 0.5) < 4 * report.standard_errors[1]

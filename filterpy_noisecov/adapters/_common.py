@@ -17,6 +17,8 @@ from ..exceptions import ModelError, NoiseCovError
 
 #: Eigenvalues of R below this fraction of its largest are raised to it for the gain only.
 R_FLOOR = 1e-9
+#: Share of the previous pass's covariances mixed into the next pass's gain (see refine_cm).
+GAIN_MEMORY = 0.01
 
 
 def gain_for(model: LinearModel, Q: FloatArray, R: FloatArray) -> SteadyStateGain:
@@ -42,7 +44,7 @@ class Refinement:
 def refine_cm(
     model: LinearModel,
     z: FloatArray,
-    start: SteadyStateGain,
+    start: tuple[FloatArray, FloatArray],
     *,
     inputs: FloatArray | None,
     x0: FloatArray | None,
@@ -55,10 +57,19 @@ def refine_cm(
 ) -> Refinement:
     """CM with the given gain, then re-estimate with the steady-state gain of each
     (PSD-projected) estimate until no parameter moves by more than ``tolerance``
-    of its own standard error, or ``max_iterations`` passes."""
+    of its own standard error, or ``max_iterations`` passes.
+
+    The gain of the next pass uses ``Q_hat + 0.01 Q_prev`` and ``R_hat + 0.01 R_prev``
+    (``Q_prev``, ``R_prev``: the covariances behind the current gain). A noisy
+    first pass from a far-off filter often projects to a singular ``Q_hat``,
+    whose open-loop gain would be useless (or unstable for an unstable ``F``);
+    the 1 % memory keeps every gain stabilising and costs nothing at the fixed
+    point (a 1 % change of Q or R barely moves the optimal gain).
+    """
     if max_iterations < 1:
         raise ModelError(f"max_iterations must be >= 1, got {max_iterations!r}.")
-    gain = start
+    Q_prev, R_prev = (np.asarray(m, dtype=np.float64) for m in start)
+    gain = steady_state_gain(model, Q_prev, R_prev)
     history = []
     previous: CMEstimate | None = None
     se = np.zeros(0)
@@ -82,8 +93,10 @@ def refine_cm(
                 return Refinement(est, iteration, True, tuple(history), se)
         previous = est
         if iteration < max_iterations:
+            Q_prev = project_psd(np.asarray(est.Q)) + GAIN_MEMORY * Q_prev
+            R_prev = project_psd(np.asarray(est.R)) + GAIN_MEMORY * R_prev
             try:
-                gain = gain_for(model, np.asarray(est.Q), np.asarray(est.R))
+                gain = steady_state_gain(model, Q_prev, R_prev)
             except NoiseCovError:
                 return Refinement(est, iteration, False, tuple(history), se)
     assert previous is not None

@@ -363,7 +363,7 @@ def estimate_statespace(
             refined = refine_cm(
                 model,
                 y,
-                gain_for(model, Qd0, R0_arr),
+                (Qd0, R0_arr),
                 inputs=u,
                 x0=start_x,
                 structure=structure,

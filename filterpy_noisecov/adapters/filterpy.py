@@ -265,11 +265,10 @@ def tune(
     est: NoiseCovEstimate
     if method == "cm":
         try:
-            start = gain_for(model, Qw_old, R_old)
             refined = refine_cm(
                 model,
                 z,
-                start,
+                (Qw_old, R_old),
                 inputs=u,
                 x0=x0,
                 structure=structure,
