@@ -462,7 +462,6 @@ def test_refinement_survives_a_first_pass_that_projects_q_to_zero():
     kf.R = np.array([[0.05]])  # truth 0.5
     zs = simulate(LinearModel(kf.F, kf.H, G=[[0.005], [0.1]]), [[2.0]], [[0.5]], 20_000, rng=4)
     _, report = tune(kf, zs, q_structure="scale")
-    first = report.estimate  # the last pass; the first is in the report's history
-    assert first.method == "cm" and report.iterations > 1
+    assert report.estimate.method == "cm" and report.iterations > 1
     assert abs(20.0 * report.q_scale - 2.0) < 4 * 20.0 * report.standard_errors[0]
     assert abs(report.R[0, 0] - 0.5) < 4 * report.standard_errors[1]
