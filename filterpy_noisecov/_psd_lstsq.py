@@ -11,6 +11,13 @@ in ``theta`` (one eigendecomposition serves every penalty ``rho``), then an
 eigenvalue projection of ``Z``, with per-run residual balancing of ``rho``.
 Its fixed points are exactly the KKT points of the problem, so the result is
 the constrained optimum, not a clipped unconstrained answer.
+
+Two faster exact paths come first: when the structures are diagonal (every
+parameter a diagonal entry) the cone reduces to bounds and bounded-variable
+least squares solves it; otherwise a log-barrier interior-point method
+(Newton steps along the central path, duality gap driven to 1e-13 of the
+data scale) does, whenever a strictly feasible start exists. ADMM is the
+fallback (e.g. fixed entries that leave no interior).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 
 from ._linalg import FloatArray, project_psd
 from ._model import ResolvedStructure
@@ -30,6 +38,102 @@ class ConstrainedSolution(NamedTuple):
     theta: FloatArray
     converged: np.ndarray[Any, np.dtype[np.bool_]]
     iterations: int
+
+
+def _bounds(structure: ResolvedStructure) -> FloatArray | None:
+    """Lower bounds on theta when the PSD constraint is just "diagonal >= 0".
+
+    That is the case when every basis matrix is a single diagonal unit entry and
+    the offsets are diagonal (diagonal or scalar structures); ``None`` otherwise.
+    """
+    lower = []
+    for part in (structure.Q, structure.R):
+        off = part.offset
+        if np.any(off - np.diag(np.diag(off))):
+            return None
+        for b in part.basis:
+            idx = np.argwhere(b)
+            if len(idx) != 1 or idx[0, 0] != idx[0, 1] or b[idx[0, 0], idx[0, 1]] != 1.0:
+                return None
+            lower.append(-off[idx[0, 0], idx[0, 0]])
+    return np.asarray(lower)
+
+
+def _barrier_solve(
+    design: FloatArray, rhs: FloatArray, structure: ResolvedStructure, theta_start: FloatArray
+) -> FloatArray | None:
+    """One run by a log-barrier interior-point method (Newton steps on the central path).
+
+    Minimises ``1/2 ||A theta - b||^2 - mu (log det Q(theta) + log det R(theta))`` for
+    ``mu -> 0``; the duality gap is ``mu (g + p)``. Returns ``None`` when no strictly
+    feasible start exists (e.g. fixed entries that make Q singular), so the caller
+    can fall back to ADMM.
+    """
+    parts = [
+        (structure.Q, slice(0, structure.Q.n_parameters)),
+        (structure.R, slice(structure.Q.n_parameters, None)),
+    ]
+    parts = [(s, sl) for s, sl in parts if s.n_parameters]
+    scale = np.linalg.norm(design, axis=0)
+    A = design / scale
+
+    def matrices(phi: FloatArray) -> list[FloatArray]:
+        theta = phi / scale
+        return [s.matrix(theta[sl]) for s, sl in parts]
+
+    def factors(mats: list[FloatArray]) -> list[FloatArray] | None:
+        try:
+            return [np.asarray(np.linalg.cholesky(m), dtype=np.float64) for m in mats]
+        except np.linalg.LinAlgError:
+            return None
+
+    # strictly feasible start: the PSD projection plus a small multiple of the identity
+    theta0 = theta_start.copy()
+    for s, sl in parts:
+        M = project_psd(s.matrix(theta_start[sl]))
+        lift = 1e-3 * max(float(np.trace(M)) / s.size, 1e-12)
+        theta0[sl] = s.parameters(M + lift * np.eye(s.size))
+    phi = theta0 * scale
+    if factors(matrices(phi)) is None:
+        return None
+    cone_dim = sum(s.size for s, _ in parts)
+    basis_scaled = [s.basis / scale[sl][:, None, None] for s, sl in parts]
+
+    def objective(phi: FloatArray, mu: float) -> float:
+        mats = matrices(phi)
+        chol = factors(mats)
+        if chol is None:
+            return np.inf
+        r = A @ phi - rhs
+        logdet = sum(2.0 * np.sum(np.log(np.diag(c))) for c in chol)
+        return float(0.5 * r @ r - mu * logdet)
+
+    r0 = A @ phi - rhs
+    mu = max(float(0.5 * r0 @ r0), 1e-300) / cone_dim
+    AtA = A.T @ A
+    target = 1e-13 * (1.0 + float(rhs @ rhs))
+    for _ in range(60):  # outer (mu) iterations
+        for _ in range(50):  # Newton on the barrier problem
+            mats = matrices(phi)
+            grad = A.T @ (A @ phi - rhs)
+            hess = AtA.copy()
+            for (_, sl), basis, M in zip(parts, basis_scaled, mats, strict=True):
+                Minv = np.linalg.inv(M)
+                T = Minv @ basis  # M^-1 E_i
+                grad[sl] -= mu * np.einsum("kaa->k", T)
+                hess[sl, sl] += mu * np.einsum("iab,jba->ij", T, T)
+            step = -np.linalg.solve(hess, grad)
+            decrement = float(-grad @ step)
+            if decrement <= 1e-14 * (1.0 + abs(objective(phi, mu))):
+                break
+            t, base = 1.0, objective(phi, mu)
+            while objective(phi + t * step, mu) > base - 0.25 * t * decrement and t > 1e-12:
+                t *= 0.5
+            phi = phi + t * step
+        if mu * cone_dim <= target:
+            break
+        mu *= 0.1
+    return np.asarray(phi / scale)
 
 
 def psd_constrained_lstsq(
@@ -59,6 +163,18 @@ def psd_constrained_lstsq(
         Iteration limit; runs that hit it are flagged, not hidden.
     """
     n_runs, k = theta_start.shape
+    lower = _bounds(structure)
+    if lower is not None:
+        # Diagonal structures: the cone constraint is a box; bounded least squares is exact.
+        theta = np.empty_like(theta_start)
+        for r in range(n_runs):
+            theta[r] = scipy.optimize.lsq_linear(
+                design, rhs[r], bounds=(lower, np.inf), method="bvls", tol=1e-14
+            ).x
+        return ConstrainedSolution(theta, np.ones(n_runs, dtype=bool), 0)
+    barrier = [_barrier_solve(design, rhs[r], structure, theta_start[r]) for r in range(n_runs)]
+    if all(b is not None for b in barrier):
+        return ConstrainedSolution(np.array(barrier), np.ones(n_runs, dtype=bool), 0)
     scale_cols = np.linalg.norm(design, axis=0)
     scaled = design / scale_cols
     Ra = np.linalg.qr(scaled, mode="r")

@@ -30,6 +30,7 @@ Paste into a downstream test module:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from hypothesis import strategies as st
@@ -41,9 +42,12 @@ from .._model import LinearModel, NoiseStructure
 __all__ = [
     "NoiseProblem",
     "covariances",
+    "kalman_filters",
+    "noise_input_matrices",
     "observable_pairs",
     "problems",
     "stable_matrices",
+    "statespace_systems",
 ]
 
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
@@ -192,3 +196,45 @@ def problems(
             if np.max(np.abs(np.linalg.eigvals(Fbar))) < 0.98:
                 L = scaled
     return NoiseProblem(model, Q, R, L, structure, kind)
+
+
+@st.composite
+def noise_input_matrices(
+    draw: st.DrawFn, n_states: int, *, max_noise: int | None = None
+) -> FloatArray:
+    """Full-column-rank noise input matrices ``G`` of shape ``(n, g)``, ``g <= n``."""
+    g = draw(st.integers(1, n_states if max_noise is None else min(max_noise, n_states)))
+    rng = np.random.default_rng(draw(SEEDS))
+    q, _ = np.linalg.qr(rng.standard_normal((n_states, g)))
+    return np.asarray(q * rng.uniform(0.5, 2.0, size=g))
+
+
+@st.composite
+def kalman_filters(draw: st.DrawFn, *, max_states: int = 4, max_outputs: int = 3) -> Any:
+    """filterpy ``KalmanFilter`` objects with a stable, observable ``(F, H)`` and SPD ``Q``, ``R``.
+
+    The filter's ``Q`` and ``R`` are random guesses (not the truth of any data).
+    """
+    from filterpy.kalman import KalmanFilter
+
+    F, H = draw(observable_pairs(max_states=max_states, max_outputs=max_outputs))
+    rng = np.random.default_rng(draw(SEEDS))
+    kf = KalmanFilter(dim_x=F.shape[0], dim_z=H.shape[0])
+    kf.F, kf.H = F, H
+    kf.Q = build_covariance(rng, F.shape[0])
+    kf.R = build_covariance(rng, H.shape[0])
+    return kf
+
+
+@st.composite
+def statespace_systems(draw: st.DrawFn, *, max_states: int = 4, max_outputs: int = 3) -> Any:
+    """Discrete ``control.StateSpace`` systems: stable, observable, inputs ``"u"`` and ``"w"``.
+
+    Input ``"u"`` is a known control, ``"w"`` a (scalar) disturbance.
+    """
+    import control
+
+    F, H = draw(observable_pairs(max_states=max_states, max_outputs=max_outputs))
+    rng = np.random.default_rng(draw(SEEDS))
+    B = rng.standard_normal((F.shape[0], 2))
+    return control.ss(F, B, H, 0, dt=1, inputs=["u", "w"])
