@@ -14,10 +14,12 @@ the constrained optimum, not a clipped unconstrained answer.
 
 Two faster exact paths come first: when the structures are diagonal (every
 parameter a diagonal entry) the cone reduces to bounds and bounded-variable
-least squares solves it; otherwise a log-barrier interior-point method
-(Newton steps along the central path, duality gap driven to 1e-13 of the
-data scale) does, whenever a strictly feasible start exists. ADMM is the
-fallback (e.g. fixed entries that leave no interior).
+least squares solves it; otherwise, up to 60 parameters, a log-barrier
+interior-point method (Newton steps along the central path, duality gap
+driven to 1e-13 of the data scale) does, whenever a strictly feasible start
+exists. ADMM handles larger problems (its steps are cheap but it converges
+only linearly; runs it leaves unconverged are retried with the barrier
+method) and problems without an interior (fixed entries making Q singular).
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ class ConstrainedSolution(NamedTuple):
     theta: FloatArray
     converged: np.ndarray[Any, np.dtype[np.bool_]]
     iterations: int
+
+
+#: Above this many parameters the barrier method's Newton steps cost more than ADMM.
+BARRIER_MAX_PARAMETERS = 60
 
 
 def _bounds(structure: ResolvedStructure) -> FloatArray | None:
@@ -172,9 +178,31 @@ def psd_constrained_lstsq(
                 design, rhs[r], bounds=(lower, np.inf), method="bvls", tol=1e-14
             ).x
         return ConstrainedSolution(theta, np.ones(n_runs, dtype=bool), 0)
-    barrier = [_barrier_solve(design, rhs[r], structure, theta_start[r]) for r in range(n_runs)]
-    if all(b is not None for b in barrier):
-        return ConstrainedSolution(np.array(barrier), np.ones(n_runs, dtype=bool), 0)
+    if k <= BARRIER_MAX_PARAMETERS:
+        barrier = [_barrier_solve(design, rhs[r], structure, theta_start[r]) for r in range(n_runs)]
+        if all(b is not None for b in barrier):
+            return ConstrainedSolution(np.array(barrier), np.ones(n_runs, dtype=bool), 0)
+    solution = _admm(design, rhs, structure, theta_start, rtol, max_iter)
+    if k > BARRIER_MAX_PARAMETERS and not np.all(solution.converged):
+        theta, converged = solution.theta.copy(), solution.converged.copy()
+        for run in np.nonzero(~converged)[0]:  # slow but sure for the runs ADMM left behind
+            retry = _barrier_solve(design, rhs[run], structure, theta_start[run])
+            if retry is not None:
+                theta[run], converged[run] = retry, True
+        return ConstrainedSolution(theta, converged, solution.iterations)
+    return solution
+
+
+def _admm(
+    design: FloatArray,
+    rhs: FloatArray,
+    structure: ResolvedStructure,
+    theta_start: FloatArray,
+    rtol: float,
+    max_iter: int,
+) -> ConstrainedSolution:
+    """ADMM on the splitting Z = (Q(theta), R(theta)) (see the module docstring)."""
+    n_runs, k = theta_start.shape
     scale_cols = np.linalg.norm(design, axis=0)
     scaled = design / scale_cols
     Ra = np.linalg.qr(scaled, mode="r")
