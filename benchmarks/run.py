@@ -16,10 +16,19 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_accuracy
 import bench_cm
+import bench_peers
+import bench_scale
 import bench_threeom
 
-BENCHMARKS = {"cm_core": bench_cm, "threeom": bench_threeom}
+BENCHMARKS = {
+    "cm_core": bench_cm,
+    "threeom": bench_threeom,
+    "accuracy": bench_accuracy,
+    "peers": bench_peers,
+    "scale": bench_scale,
+}
 
 
 def machine() -> dict[str, object]:
@@ -67,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
             "result": result,
         }
         (out / f"{name}.json").write_text(json.dumps(payload, indent=2) + "\n")
+        if hasattr(module, "figure"):
+            payload["figure"] = str(module.figure(result, out / f"{name}.png"))
+            (out / f"{name}.json").write_text(json.dumps(payload, indent=2) + "\n")
         table = module.markdown(result)
         (out / f"{name}.md").write_text(table + "\n")
         print(f"## {name} ({payload['mode']}, {payload['wall_seconds']:.1f} s)\n\n{table}\n")

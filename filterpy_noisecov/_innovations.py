@@ -222,6 +222,18 @@ def fixed_gain_innovations(
     schur: SchurForm | None = None,
 ) -> FloatArray:
     """Unchecked kernel of :func:`innovations` (arguments already validated)."""
+    return innovation_chunk(model, z, filter_gain, u, x0, schur)[0]
+
+
+def innovation_chunk(
+    model: LinearModel,
+    z: FloatArray,
+    filter_gain: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    schur: SchurForm | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Innovations of one stretch of data and the prior state after it (to continue)."""
     Kp = model.F @ filter_gain
     Fbar = model.F - Kp @ model.H
     schur = SchurForm(Fbar) if schur is None else schur
@@ -232,4 +244,55 @@ def fixed_gain_innovations(
     e = z - right_multiply(x_prior, model.H.T)
     if model.n_inputs:
         e = e - right_multiply(u, model.D.T)
-    return np.asarray(e)
+    x_next = x_prior[..., -1, :] @ Fbar.T + drive[..., -1, :]
+    return np.asarray(e), np.asarray(x_next)
+
+
+#: Elements (runs x samples x states) per chunk of the streamed innovation filter.
+CHUNK_ELEMENTS = 2**20
+
+
+def streamed_autocovariance(
+    model: LinearModel,
+    z: FloatArray,
+    filter_gain: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    n_lags: int,
+    burn_in: int,
+) -> FloatArray:
+    """Sample autocovariances of the innovations without holding them all in memory.
+
+    The log is filtered in time chunks (the state carried across), and the
+    lagged products are accumulated with the last ``n_lags - 1`` innovations of
+    the previous chunk, so the working memory is ``O(chunk * n)`` on top of the
+    data. Equal to ``lagged_products(innovations[burn_in:], n_lags)``.
+    """
+    n_samples = z.shape[-2]
+    lead = z.shape[:-2]
+    runs = int(np.prod(lead)) if lead else 1
+    chunk = max(256, CHUNK_ELEMENTS // max(runs * max(model.n_states, model.n_outputs), 1))
+    Kp = model.F @ filter_gain
+    schur = SchurForm(model.F - Kp @ model.H)
+    p = model.n_outputs
+    sums = np.zeros((*lead, n_lags, p, p))
+    prev = np.zeros((*lead, 0, p))
+    state = x0
+    for start in range(0, n_samples, chunk):
+        stop = min(start + chunk, n_samples)
+        e, state = innovation_chunk(
+            model, z[..., start:stop, :], filter_gain, u[..., start:stop, :], state, schur
+        )
+        if stop <= burn_in:
+            continue
+        kept = e[..., max(burn_in - start, 0) :, :]
+        ext = np.concatenate([prev, kept], axis=-2)
+        offset = prev.shape[-2]
+        for j in range(n_lags):
+            first = max(offset, j)
+            later = ext[..., first:, :]
+            earlier = ext[..., first - j : ext.shape[-2] - j, :]
+            sums[..., j, :, :] += np.swapaxes(later, -1, -2) @ earlier
+        prev = ext[..., ext.shape[-2] - (n_lags - 1) :, :] if n_lags > 1 else ext[..., :0, :]
+    kept_total = n_samples - burn_in
+    return np.asarray(sums / (kept_total - np.arange(n_lags))[:, None, None])

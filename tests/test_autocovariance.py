@@ -80,3 +80,22 @@ def test_sample_converges_to_theoretical_autocovariance():
     se_lag = np.sqrt(np.outer(np.diag(S), np.diag(S)) / n)
     assert np.all(np.abs(C_hat[0] - S) < 5 * se_lag0)
     assert np.all(np.abs(C_hat[1:] - C[1:]) < 5 * se_lag)
+
+
+@pytest.mark.parametrize("burn_in", [0, 37, 600])
+def test_streamed_autocovariance_equals_the_direct_one(monkeypatch, burn_in):
+    """Chunked filtering (state carried over, lag products across chunk edges) gives the
+    same autocovariances as filtering the whole log at once."""
+    import filterpy_noisecov._innovations as inn
+    from filterpy_noisecov._autocovariance import lagged_products
+
+    model = LinearModel([[0.8, 0.3], [-0.2, 0.6]], [[1.0, 0.0], [0.5, 1.0]], B=[[1.0], [0.0]])
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((3, 5000, 1))
+    z = simulate(model, np.eye(2) * 0.3, np.eye(2) * 0.5, 5000, inputs=u, n_runs=3, rng=1)
+    L = steady_state_gain(model, np.eye(2), np.eye(2)).filter_gain
+    x0 = np.array([1.0, 2.0])
+    whole = lagged_products(inn.fixed_gain_innovations(model, z, L, u, x0)[..., burn_in:, :], 4)
+    monkeypatch.setattr(inn, "CHUNK_ELEMENTS", 300)  # 256-sample chunks: 20 of them
+    chunked = inn.streamed_autocovariance(model, z, L, u, x0, 4, burn_in)
+    assert np.allclose(chunked, whole, rtol=1e-12, atol=1e-14)

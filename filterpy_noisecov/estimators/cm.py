@@ -22,14 +22,14 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
-from .._autocovariance import AutocovarianceMap, check_lags, lagged_products
+from .._autocovariance import AutocovarianceMap, check_lags
 from .._innovations import (
     as_initial_state,
     as_inputs,
     check_filter_gain,
     closed_loop_matrix,
-    fixed_gain_innovations,
     steady_state_gain,
+    streamed_autocovariance,
 )
 from .._linalg import FloatArray, min_eigenvalues, project_psd
 from .._model import LinearModel, NoiseStructure, ResolvedStructure
@@ -379,8 +379,7 @@ def estimate_cm(
             "log or fewer lags."
         )
     design = _design_or_raise(model, L, lags, structure, rank_rtol)
-    e = fixed_gain_innovations(model, z, L, u, start)
-    C_hat = lagged_products(e[..., burn:, :], lags)
+    C_hat = streamed_autocovariance(model, z, L, u, start, lags, burn)
     options = {
         "gain": gain_source,
         "n_lags": lags,
