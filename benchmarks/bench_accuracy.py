@@ -123,27 +123,19 @@ def run(quick: bool = False) -> dict[str, Any]:
                 bound = cramer_rao_bound(model, Q, R, n).variances
                 kind = "Whittle"
             rows = {}
+            gain, start, Q0, R0 = sysdef["gain"], sysdef["x0"], sysdef["Q0"], sysdef["R0"]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", IndefiniteEstimateWarning)
                 warnings.simplefilter("ignore", DivergenceWarning)
                 estimators = {
-                    "CM (filter gain)": lambda z=z: estimate_cm(
-                        model, z, filter_gain=sysdef["gain"], x0=sysdef["x0"], constraint="none"
+                    "CM (filter gain)": lambda z=z, m=model, L=gain, x=start: estimate_cm(
+                        m, z, filter_gain=L, x0=x, constraint="none"
                     ),
-                    "CM (K = 0)": lambda z=z: estimate_cm(
-                        model,
-                        z,
-                        filter_gain=np.zeros_like(sysdef["gain"]),
-                        x0=sysdef["x0"],
-                        constraint="none",
+                    "CM (K = 0)": lambda z=z, m=model, L=gain, x=start: estimate_cm(
+                        m, z, filter_gain=np.zeros_like(L), x0=x, constraint="none"
                     ),
-                    "3-OM": lambda z=z: estimate_threeom(
-                        model,
-                        z,
-                        Q0=sysdef["Q0"],
-                        R0=sysdef["R0"],
-                        x0=sysdef["x0"],
-                        P0=np.eye(model.n_states),
+                    "3-OM": lambda z=z, m=model, q=Q0, r=R0, x=start: estimate_threeom(
+                        m, z, Q0=q, R0=r, x0=x, P0=np.eye(m.n_states)
                     ),
                 }
                 for label, fn in estimators.items():
@@ -248,6 +240,11 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     for i, n in enumerate(curve["n"]):
         lines.append(
-            f"| {n} | {curve['rmse_Q'][i]:.4f} | {curve['crlb_sd_Q'][i]:.4f} | {curve['rmse_R'][i]:.4f} | {curve['crlb_sd_R'][i]:.4f} |"
+            "| "
+            + " | ".join(
+                [str(n)]
+                + [f"{curve[key][i]:.4f}" for key in ("rmse_Q", "crlb_sd_Q", "rmse_R", "crlb_sd_R")]
+            )
+            + " |"
         )
     return "\n".join(lines)

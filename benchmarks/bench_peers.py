@@ -14,11 +14,10 @@ import warnings
 from typing import Any
 
 import numpy as np
+from peers import pykalman_em, statsmodels_mle
 
 from filterpy_noisecov import IndefiniteEstimateWarning, estimate_cm, simulate
 from filterpy_noisecov.examples import seed_example
-
-from peers import pykalman_em, statsmodels_mle
 
 
 def _cm(model: Any, z: np.ndarray, gain: float, x0: np.ndarray) -> Any:
@@ -142,7 +141,8 @@ def run(quick: bool = False) -> dict[str, Any]:
 def markdown(result: dict[str, Any]) -> str:
     rows = result["paper_experiment"]
     lines = [
-        f"### Paper's experiment: M = {result['n_runs']} runs of N = {result['n_samples']}, same data",
+        f"### Paper's experiment: M = {result['n_runs']} runs of N = {result['n_samples']}, "
+        "same data",
         "",
         "| method | E[Q] | var Q | RMSE Q | E[R] | var R | RMSE R | total time |",
         "|---|---|---|---|---|---|---|---|",
@@ -156,7 +156,8 @@ def markdown(result: dict[str, Any]) -> str:
         )
     lines.append("")
     lines.append(
-        f"CM is {result['speedup_vs_statsmodels']:.0f}x faster than statsmodels MLE over the same runs."
+        f"CM is {result['speedup_vs_statsmodels']:.0f}x faster than statsmodels MLE over the "
+        "same runs."
     )
     long = result["long_log"]
     needed = long["pykalman_iterations_to_1pct_of_mle"]
@@ -166,19 +167,23 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| method | Q | R | time |",
         "|---|---|---|---|",
-        f"| CM(K = 0.2) | {long['cm_Q']:.4f} | {long['cm_R']:.4f} | {long['cm_seconds'] * 1e3:.1f} ms |",
-        f"| statsmodels MLE | {long['statsmodels_Q']:.4f} | {long['statsmodels_R']:.4f} | {long['statsmodels_seconds']:.2f} s |",
+        f"| CM(K = 0.2) | {long['cm_Q']:.4f} | {long['cm_R']:.4f} | "
+        f"{long['cm_seconds'] * 1e3:.1f} ms |",
+        f"| statsmodels MLE | {long['statsmodels_Q']:.4f} | {long['statsmodels_R']:.4f} | "
+        f"{long['statsmodels_seconds']:.2f} s |",
         f"| pykalman EM, one iteration | | | {long['pykalman_seconds_per_iteration']:.2f} s |",
         "| pykalman EM to 1 % of the MLE | | | "
         + (
-            f"{needed} iterations: {long['pykalman_seconds_to_1pct_extrapolated']:.0f} s (extrapolated) |"
+            f"{needed} iterations: {long['pykalman_seconds_to_1pct_extrapolated']:.0f} s "
+            "(extrapolated) |"
             if needed
             else f"not within 1 % after {long['pykalman_iterations_cap']} iterations |"
         ),
         "",
         f"CM is {long['speedup_vs_statsmodels']:.0f}x faster than statsmodels MLE"
         + (
-            f" and {long['speedup_vs_pykalman_converged']:.0f}x faster than pykalman EM run to 1 % of the MLE."
+            f" and {long['speedup_vs_pykalman_converged']:.0f}x faster than pykalman EM run to "
+            "1 % of the MLE."
             if needed
             else "."
         ),

@@ -22,7 +22,7 @@ from filterpy_noisecov import (
     simulate,
     steady_state_gain,
 )
-from filterpy_noisecov.testing.strategies import build_covariance, build_stable_matrix
+from filterpy_noisecov.testing.strategies import build_stable_matrix
 
 
 def _model(n: int, p: int, seed: int) -> tuple[LinearModel, np.ndarray, np.ndarray]:
@@ -159,7 +159,8 @@ def markdown(result: dict[str, Any]) -> str:
         )
         m3 = "-" if r["threeom_peak_mib"] is None else f"{r['threeom_peak_mib']:.1f} MiB"
         lines.append(
-            f"| {r['n_samples']} | {r['cm_seconds']:.3f} s | {r['cm_peak_mib']:.1f} MiB | {r['data_mib']:.1f} MiB | {t3} | {m3} |"
+            f"| {r['n_samples']} | {r['cm_seconds']:.3f} s | {r['cm_peak_mib']:.1f} MiB | "
+            f"{r['data_mib']:.1f} MiB | {t3} | {m3} |"
         )
     lines += [
         "",
@@ -170,6 +171,7 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     for r in result["threeom_vs_states"]:
         lines.append(
-            f"| {r['n_states']} | {r['n_outputs']} | {r['n_samples']} | {r['threeom_seconds']:.2f} s |"
+            f"| {r['n_states']} | {r['n_outputs']} | {r['n_samples']} | "
+            f"{r['threeom_seconds']:.2f} s |"
         )
     return "\n".join(lines)
