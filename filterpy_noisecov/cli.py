@@ -126,23 +126,38 @@ def _estimate_command(args: argparse.Namespace) -> int:
     except NoiseCovError as exc:
         print(f"noisecov: {exc}", file=sys.stderr)
         return 2
-    if args.json == "-":
-        json.dump(payload, sys.stdout)
+    return _emit(text, payload, args.json)
+
+
+def _emit(text: str, payload: object, json_path: str | None) -> int:
+    """Print ``text`` (or, with ``--json -``, only the JSON) and write ``--json FILE``."""
+    if json_path == "-":
+        json.dump(payload, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
     print(text)
-    if args.json:
+    if json_path:
         try:
-            with open(args.json, "w", encoding="utf-8") as handle:
+            with open(json_path, "w", encoding="utf-8") as handle:
                 json.dump(payload, handle, indent=2)
         except OSError as exc:
-            print(f"noisecov: cannot write {args.json}: {exc}", file=sys.stderr)
+            print(f"noisecov: cannot write {json_path}: {exc}", file=sys.stderr)
             return 2
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``noisecov`` console script."""
+    try:
+        return _main(argv)
+    except BrokenPipeError:  # e.g. `noisecov demo --json - | head`: the reader left early
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -160,19 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except OSError as exc:
                 print(f"noisecov: cannot write {args.figure}: {exc}", file=sys.stderr)
                 return 2
-        if args.json == "-":
-            json.dump(result, sys.stdout, indent=2)
-            sys.stdout.write("\n")
-            return 0
-        print(format_seed_table(result))
-        if args.json:
-            try:
-                with open(args.json, "w", encoding="utf-8") as handle:
-                    json.dump(result, handle, indent=2)
-            except OSError as exc:
-                print(f"noisecov: cannot write {args.json}: {exc}", file=sys.stderr)
-                return 2
-        return 0
+        return _emit(format_seed_table(result), result, args.json)
     parser.error(f"unknown command {args.command!r}")  # pragma: no cover - argparse guards this
     return 2  # pragma: no cover
 

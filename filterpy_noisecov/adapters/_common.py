@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -13,7 +13,8 @@ from .._model import LinearModel, NoiseStructure
 from .._result import CMEstimate, NoiseCovEstimate, _jsonable
 from ..diagnostics import WhitenessReport, whiteness
 from ..estimators.cm import burn_in_for, cm_parameter_covariance, estimate_cm
-from ..exceptions import ModelError, NoiseCovError
+from ..estimators.threeom import estimate_threeom
+from ..exceptions import IdentifiabilityError, ModelError, NoiseCovError
 
 #: Eigenvalues of R below this fraction of its largest are raised to it for the gain only.
 R_FLOOR = 1e-9
@@ -121,6 +122,105 @@ def diagnose(
     closed = model.F - gain.predictor_gain @ model.H
     burn = burn_in_for(closed, e.shape[0])
     return whiteness(e, gain.innovation_covariance, burn_in=burn)
+
+
+class Estimated(NamedTuple):
+    """What :func:`run_estimator` found."""
+
+    estimate: NoiseCovEstimate
+    iterations: int
+    converged: bool
+    standard_errors: FloatArray
+
+
+def run_estimator(
+    model: LinearModel,
+    z: FloatArray,
+    method: str,
+    Q0: FloatArray,
+    R0: FloatArray,
+    *,
+    inputs: FloatArray | None,
+    x0: FloatArray | None,
+    P0: FloatArray | None,
+    structure: NoiseStructure,
+    max_iterations: int,
+    tolerance: float,
+    n_lags: int | None,
+    burn_in: int | None,
+    constraint: str,
+    advice: str,
+) -> Estimated:
+    """The adapters' estimation step: refined CM or one 3-OM pass from (Q0, R0).
+
+    An :class:`IdentifiabilityError` is re-raised with ``advice`` appended (what
+    to change in the adapter's own terms).
+    """
+    if method == "cm":
+        try:
+            refined = refine_cm(
+                model,
+                z,
+                (Q0, R0),
+                inputs=inputs,
+                x0=x0,
+                structure=structure,
+                max_iterations=max_iterations,
+                tolerance=tolerance,
+                n_lags=n_lags,
+                burn_in=burn_in,
+                constraint=constraint,
+            )
+        except IdentifiabilityError as exc:
+            raise IdentifiabilityError(f"{exc} {advice}") from exc
+        return Estimated(
+            refined.estimate, refined.iterations, refined.converged, refined.standard_errors
+        )
+    if method == "threeom":
+        est = estimate_threeom(
+            model, z, Q0=Q0, R0=R0, x0=x0, P0=P0, inputs=inputs, structure=structure
+        )
+        return Estimated(
+            est, 1, not bool(np.any(est.diverged)), np.asarray(est.theta_standard_errors)
+        )
+    raise ModelError(f"method must be 'cm' or 'threeom', got {method!r}.")
+
+
+def make_report(
+    model: LinearModel,
+    z: FloatArray,
+    found: Estimated,
+    start: tuple[FloatArray, FloatArray],
+    *,
+    Q_out: FloatArray,
+    inputs: FloatArray | None,
+    x0: FloatArray | None,
+    q_scale: float | None = None,
+    diagnostics: bool = True,
+) -> TuningReport:
+    """Gains of the (PSD-projected) estimate and the before/after diagnostics on ``z``.
+
+    ``Q_out`` is the tuned Q in the caller's coordinates; ``start`` the
+    covariances the caller started from (in the model's coordinates).
+    """
+    est = found.estimate
+    Q_model = np.asarray(project_psd(np.asarray(est.Q)))
+    R_new = np.asarray(project_psd(np.asarray(est.R)))
+    gain = gain_for(model, Q_model, R_new)
+    return TuningReport(
+        Q=Q_out,
+        R=R_new,
+        filter_gain=gain.filter_gain,
+        predictor_gain=gain.predictor_gain,
+        prior_covariance=gain.prior_covariance,
+        estimate=est,
+        iterations=found.iterations,
+        converged=found.converged,
+        standard_errors=found.standard_errors,
+        before=diagnose(model, z, *start, inputs=inputs, x0=x0) if diagnostics else None,
+        after=diagnose(model, z, Q_model, R_new, inputs=inputs, x0=x0) if diagnostics else None,
+        q_scale=q_scale,
+    )
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,9 +29,8 @@ from .._model import (
 )
 from .._result import NoiseCovEstimate
 from .._validation import as_covariance
-from ..estimators.threeom import estimate_threeom
-from ..exceptions import DimensionError, IdentifiabilityError, ModelError
-from ._common import TuningReport, diagnose, gain_for, refine_cm
+from ..exceptions import DimensionError, ModelError
+from ._common import TuningReport, make_report, run_estimator
 
 __all__ = ["StateSpaceEstimate", "estimate_statespace", "model_from_statespace"]
 
@@ -357,71 +356,40 @@ def estimate_statespace(
         Qd0 = np.eye(g) if Q0 is None else as_covariance(Q0, "Q0", g)
     R0_arr = np.eye(model.n_outputs) if R0 is None else as_covariance(R0, "R0", model.n_outputs)
     start_x = None if x0 is None else np.asarray(x0, dtype=np.float64)
-    est: NoiseCovEstimate
-    if method == "cm":
-        try:
-            refined = refine_cm(
-                model,
-                y,
-                (Qd0, R0_arr),
-                inputs=u,
-                x0=start_x,
-                structure=structure,
-                max_iterations=max_iterations,
-                tolerance=tolerance,
-                n_lags=n_lags,
-                burn_in=burn_in,
-                constraint="psd",
-            )
-        except IdentifiabilityError as exc:
-            raise IdentifiabilityError(
-                f"{exc} For a StateSpace, a diagonal q_structure or fewer disturbance inputs "
-                "estimates fewer parameters."
-            ) from exc
-        est, iterations, converged, se = (
-            refined.estimate,
-            refined.iterations,
-            refined.converged,
-            refined.standard_errors,
-        )
-    elif method == "threeom":
-        if sm.continuous:
-            raise ModelError("method='threeom' needs a discrete system; sample it first.")
-        recursive = estimate_threeom(
-            model, y, Q0=Qd0, R0=R0_arr, x0=start_x, inputs=u, structure=structure
-        )
-        est, iterations, converged = recursive, 1, not bool(recursive.diverged)
-        se = np.asarray(recursive.theta_standard_errors)
-    else:
-        raise ModelError(f"method must be 'cm' or 'threeom', got {method!r}.")
-    R_new = np.asarray(project_psd(np.asarray(est.R)))
+    if method == "threeom" and sm.continuous:
+        raise ModelError("method='threeom' needs a discrete system; sample it first.")
+    found = run_estimator(
+        model,
+        y,
+        method,
+        Qd0,
+        R0_arr,
+        inputs=u,
+        x0=start_x,
+        P0=None,
+        structure=structure,
+        max_iterations=max_iterations,
+        tolerance=tolerance,
+        n_lags=n_lags,
+        burn_in=burn_in,
+        constraint="psd",
+        advice="For a StateSpace, a diagonal q_structure or fewer disturbance inputs estimates "
+        "fewer parameters.",
+    )
+    est = found.estimate
     Q_model = np.asarray(project_psd(np.asarray(est.Q)))  # in the model's noise coordinates
     if sm.continuous:
         theta_q = np.asarray(est.theta)[: qc_structure.n_parameters]
         Q_out = np.asarray(project_psd(qc_structure.matrix(theta_q)))
     else:
         Q_out = Q_model
-    gain = gain_for(model, Q_model, R_new)
-    report = TuningReport(
-        Q=Q_out,
-        R=R_new,
-        filter_gain=gain.filter_gain,
-        predictor_gain=gain.predictor_gain,
-        prior_covariance=gain.prior_covariance,
-        estimate=est,
-        iterations=iterations,
-        converged=converged,
-        standard_errors=se,
-        before=diagnose(model, y, Qd0, R0_arr, inputs=u, x0=start_x),
-        after=diagnose(model, y, Q_model, R_new, inputs=u, x0=start_x),
-        q_scale=None,
-    )
+    report = make_report(model, y, found, (Qd0, R0_arr), Q_out=Q_out, inputs=u, x0=start_x)
     return StateSpaceEstimate(
         Q=Q_out,
-        R=R_new,
-        filter_gain=gain.filter_gain,
-        predictor_gain=gain.predictor_gain,
-        prior_covariance=gain.prior_covariance,
+        R=report.R,
+        filter_gain=report.filter_gain,
+        predictor_gain=report.predictor_gain,
+        prior_covariance=report.prior_covariance,
         report=report,
         model=model,
         control_indices=sm.control_indices,

@@ -18,16 +18,14 @@ from numpy.typing import ArrayLike
 from .._autocovariance import lagged_products
 from .._linalg import FloatArray, project_psd
 from .._model import CovarianceStructure, LinearModel, NoiseStructure, StructureSpec
-from .._result import NoiseCovEstimate
 from .._validation import as_float_array
 from ..estimators.cm import (
     cm_parameter_covariance,
     default_n_lags,
     estimate_cm_from_autocovariance,
 )
-from ..estimators.threeom import estimate_threeom
 from ..exceptions import DataError, DimensionError, IdentifiabilityError, ModelError
-from ._common import TuningReport, diagnose, gain_for, refine_cm
+from ._common import Estimated, TuningReport, make_report, run_estimator
 
 QStructure = Literal["full", "diagonal", "scale", "factor"]
 
@@ -160,11 +158,10 @@ def _to_filter_q(fm: _FilterModel, Qw: FloatArray) -> FloatArray:
     return np.asarray(project_psd(fm.noise_input @ Qw @ fm.noise_input.T))
 
 
-def _identifiability_advice(exc: IdentifiabilityError) -> IdentifiabilityError:
-    return IdentifiabilityError(
-        f"{exc} For a filter, q_structure='diagonal', 'scale' (Q = c * kf.Q, e.g. the var of "
-        "Q_discrete_white_noise) or 'factor' (Q on the range of kf.Q) estimates fewer parameters."
-    )
+FILTER_ADVICE = (
+    "For a filter, q_structure='diagonal', 'scale' (Q = c * kf.Q, e.g. the var of "
+    "Q_discrete_white_noise) or 'factor' (Q on the range of kf.Q) estimates fewer parameters."
+)
 
 
 def tune(
@@ -262,59 +259,32 @@ def tune(
         if fm.noise_input.shape[1] != model.n_states or q_structure in ("scale", "factor")
         else Q_old
     )
-    est: NoiseCovEstimate
-    if method == "cm":
-        try:
-            refined = refine_cm(
-                model,
-                z,
-                (Qw_old, R_old),
-                inputs=u,
-                x0=x0,
-                structure=structure,
-                max_iterations=max_iterations,
-                tolerance=tolerance,
-                n_lags=n_lags,
-                burn_in=burn_in,
-                constraint=constraint,
-            )
-        except IdentifiabilityError as exc:
-            raise _identifiability_advice(exc) from exc
-        est = refined.estimate
-        iterations, converged, se = refined.iterations, refined.converged, refined.standard_errors
-    elif method == "threeom":
-        recursive = estimate_threeom(
-            model,
-            z,
-            Q0=Qw_old,
-            R0=R_old,
-            x0=x0,
-            P0=np.asarray(kf.P, dtype=np.float64),
-            inputs=u,
-            structure=structure,
-        )
-        est = recursive
-        iterations, converged = 1, not bool(recursive.diverged)
-        se = np.asarray(recursive.theta_standard_errors)
-    else:
-        raise ModelError(f"method must be 'cm' or 'threeom', got {method!r}.")
-    Q_new = _to_filter_q(fm, np.asarray(est.Q))
-    R_new = np.asarray(project_psd(np.asarray(est.R)))
-    q_scale = float(np.asarray(est.theta)[0]) if fm.q_scale_basis else None
-    gain = gain_for(model, project_psd(np.asarray(est.Q)), R_new)
-    report = TuningReport(
-        Q=Q_new,
-        R=R_new,
-        filter_gain=gain.filter_gain,
-        predictor_gain=gain.predictor_gain,
-        prior_covariance=gain.prior_covariance,
-        estimate=est,
-        iterations=iterations,
-        converged=converged,
-        standard_errors=se,
-        before=diagnose(model, z, Qw_old, R_old, inputs=u, x0=x0),
-        after=diagnose(model, z, np.asarray(est.Q), R_new, inputs=u, x0=x0),
-        q_scale=q_scale,
+    found = run_estimator(
+        model,
+        z,
+        method,
+        Qw_old,
+        R_old,
+        inputs=u,
+        x0=x0,
+        P0=np.asarray(kf.P, dtype=np.float64),
+        structure=structure,
+        max_iterations=max_iterations,
+        tolerance=tolerance,
+        n_lags=n_lags,
+        burn_in=burn_in,
+        constraint=constraint,
+        advice=FILTER_ADVICE,
+    )
+    report = make_report(
+        model,
+        z,
+        found,
+        (Qw_old, R_old),
+        Q_out=_to_filter_q(fm, np.asarray(found.estimate.Q)),
+        inputs=u,
+        x0=x0,
+        q_scale=float(np.asarray(found.estimate.theta)[0]) if fm.q_scale_basis else None,
     )
     tuned = copy.deepcopy(kf)
     apply_tuning(tuned, report)
@@ -421,23 +391,18 @@ def tune_from_innovations(
             n_used=kept.shape[0],
         )
     except IdentifiabilityError as exc:
-        raise _identifiability_advice(exc) from exc
+        raise IdentifiabilityError(f"{exc} {FILTER_ADVICE}") from exc
     se = np.sqrt(np.maximum(np.diag(cm_parameter_covariance(model, est)), 0.0))
-    R_new = np.asarray(project_psd(np.asarray(est.R)))
-    gain = gain_for(model, project_psd(np.asarray(est.Q)), R_new)
-    report = TuningReport(
-        Q=_to_filter_q(fm, np.asarray(est.Q)),
-        R=R_new,
-        filter_gain=gain.filter_gain,
-        predictor_gain=gain.predictor_gain,
-        prior_covariance=gain.prior_covariance,
-        estimate=est,
-        iterations=1,
-        converged=True,
-        standard_errors=se,
-        before=None,
-        after=None,
+    report = make_report(
+        model,
+        e,
+        Estimated(est, 1, True, se),
+        (np.asarray(est.Q), np.asarray(est.R)),
+        Q_out=_to_filter_q(fm, np.asarray(est.Q)),
+        inputs=None,
+        x0=None,
         q_scale=float(np.asarray(est.theta)[0]) if fm.q_scale_basis else None,
+        diagnostics=False,  # the measurements are not at hand, only the innovations
     )
     tuned = copy.deepcopy(kf)
     apply_tuning(tuned, report)
