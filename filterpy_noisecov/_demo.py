@@ -62,7 +62,11 @@ NOTES = (
 )
 
 
-def run_seed_experiment(n_runs: int | None = None, rng: int = 2009) -> dict[str, Any]:
+def run_seed_experiment(
+    n_runs: int | None = None,
+    rng: int = 2009,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> dict[str, Any]:
     """Run the paper's Monte Carlo experiment: every row on the same simulated logs.
 
     Returns
@@ -77,7 +81,9 @@ def run_seed_experiment(n_runs: int | None = None, rng: int = 2009) -> dict[str,
     z = simulate(ex.model, ex.Q, ex.R, ex.n_samples, x0=ex.x0, P0=ex.P0, n_runs=runs, rng=rng)
     sim_seconds = time.perf_counter() - t0
     rows: dict[str, Any] = {}
-    for label, paper, run in ROWS:
+    for done, (label, paper, run) in enumerate(ROWS):
+        if progress is not None:
+            progress(done, len(ROWS), label)
         t0 = time.perf_counter()
         est = run(ex.model, z, ex.x0)
         seconds = time.perf_counter() - t0
@@ -98,6 +104,8 @@ def run_seed_experiment(n_runs: int | None = None, rng: int = 2009) -> dict[str,
             "variant": est.variant,
             "paper": None if paper is None else dict(PAPER_TABLE[paper]),
         }
+    if progress is not None:
+        progress(len(ROWS), len(ROWS), "done")
     bound = cramer_rao_bound(ex.model, ex.Q, ex.R, ex.n_samples)
     return {
         "experiment": "SYSID 2009 seed example",

@@ -20,7 +20,9 @@ EPILOG = """examples:
   noisecov demo --json out.json also write the numbers as JSON
   noisecov demo --figure q.png  also draw the slide-17 figure (EKF vs 3-OM)
 
-exit codes: 0 success, 2 bad usage or input"""
+exit codes: 0 success, 2 bad usage or input (a one-line message on stderr)
+
+A progress bar is drawn on stderr when it is a terminal; piped output stays clean."""
 
 
 def _positive_int(text: str) -> int:
@@ -129,6 +131,15 @@ def _estimate_command(args: argparse.Namespace) -> int:
     return _emit(text, payload, args.json)
 
 
+def _progress_bar(done: int, total: int, label: str) -> None:
+    """A one-line progress bar on stderr (only used when stderr is a terminal)."""
+    width = 30
+    filled = width * done // max(total, 1)
+    end = "\n" if done >= total else ""
+    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {label:<20}{end}")
+    sys.stderr.flush()
+
+
 def _emit(text: str, payload: object, json_path: str | None) -> int:
     """Print ``text`` (or, with ``--json -``, only the JSON) and write ``--json FILE``."""
     if json_path == "-":
@@ -168,7 +179,9 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.command == "demo":
         from ._demo import format_seed_table, plot_slide17, run_seed_experiment
 
-        result = run_seed_experiment(n_runs=args.runs, rng=args.seed)
+        result = run_seed_experiment(
+            n_runs=args.runs, rng=args.seed, progress=_progress_bar if sys.stderr.isatty() else None
+        )
         if args.figure:
             try:
                 result["figure"] = str(plot_slide17(args.figure, rng=args.seed))
