@@ -8,11 +8,11 @@ from the measured ones and marked so.
 from __future__ import annotations
 
 import time
-import tracemalloc
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_cm import peak_memory
 
 from filterpy_noisecov import (
     LinearModel,
@@ -42,16 +42,6 @@ def _seconds(fn: Any) -> float:
     return time.perf_counter() - t0
 
 
-def _peak_mib(fn: Any) -> float:
-    """Peak traced allocation of one call (a separate call: tracing slows Python code)."""
-    tracemalloc.start()
-    try:
-        fn()
-        return tracemalloc.get_traced_memory()[1] / 2**20
-    finally:
-        tracemalloc.stop()
-
-
 def run(quick: bool = False) -> dict[str, Any]:
     model, Q, R = _model(4, 2, 1)
     L = steady_state_gain(model, np.eye(4), np.eye(2)).filter_gain
@@ -71,13 +61,13 @@ def run(quick: bool = False) -> dict[str, Any]:
         row: dict[str, Any] = {
             "n_samples": N,
             "cm_seconds": min(_seconds(cm) for _ in range(3 if N < 10**6 else 1)),
-            "cm_peak_mib": _peak_mib(cm),
+            "cm_peak_mib": peak_memory(cm),
             "data_mib": z.nbytes / 2**20,
         }
         if N <= threeom_max:
             row |= {
                 "threeom_seconds": _seconds(threeom),
-                "threeom_peak_mib": _peak_mib(threeom) if N == sizes[0] else None,
+                "threeom_peak_mib": peak_memory(threeom) if N == sizes[0] else None,
                 "threeom_extrapolated": False,
             }
         vs_n_samples.append(row)

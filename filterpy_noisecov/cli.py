@@ -86,9 +86,8 @@ def _estimate_command(args: argparse.Namespace) -> int:
 
     from ._files import read_data, read_model
     from ._model import NoiseStructure
-    from .adapters._common import refine_cm
+    from .adapters._common import run_estimator
     from .estimators.cm import estimate_cm
-    from .estimators.threeom import estimate_threeom
     from .exceptions import NoiseCovError
 
     try:
@@ -98,32 +97,33 @@ def _estimate_command(args: argparse.Namespace) -> int:
         Q0 = extras.get("Q0", np.eye(model.n_noise))
         R0 = extras.get("R0", np.eye(model.n_outputs))
         payload: dict[str, object]
-        if args.method == "threeom":
-            result = estimate_threeom(model, z, Q0=Q0, R0=R0, inputs=u, structure=structure)
-            text, payload = result.summary(), result.to_dict()
-        elif "filter_gain" in extras:
+        if args.method == "cm" and "filter_gain" in extras:
             result_cm = estimate_cm(
                 model, z, filter_gain=extras["filter_gain"], inputs=u, structure=structure
             )
             text, payload = result_cm.summary(), result_cm.to_dict()
         else:
-            refined = refine_cm(
+            found = run_estimator(
                 model,
                 z,
-                (Q0, R0),
+                args.method,
+                Q0,
+                R0,
                 inputs=u,
                 x0=None,
+                P0=None,
                 structure=structure,
                 max_iterations=5,
                 tolerance=0.25,
                 n_lags=None,
                 burn_in=None,
                 constraint="psd",
+                advice="Use --q-structure diagonal, or a G with fewer columns in the model file.",
             )
-            text = refined.estimate.summary() + f"\n  refinement: {refined.iterations} pass(es)"
-            payload = refined.estimate.to_dict() | {
-                "iterations": refined.iterations,
-                "standard_errors": refined.standard_errors.tolist(),
+            text = found.estimate.summary() + f"\n  estimation passes: {found.iterations}"
+            payload = found.estimate.to_dict() | {
+                "iterations": found.iterations,
+                "standard_errors": found.standard_errors.tolist(),
             }
     except NoiseCovError as exc:
         print(f"noisecov: {exc}", file=sys.stderr)
