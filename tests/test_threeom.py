@@ -96,24 +96,24 @@ def test_plain_ekf_cannot_move_theta(seed_model):
     )
 
 
+#: The start of slide 17 (SYSID 2009): Q0 = 1 in linear coordinates, R known, P_xtheta0 = 0.5.
+SLIDE17_START = {
+    "Q0": 1.0,
+    "R0": 1.0,
+    "x0": [20.0],
+    "P0": 1.0,
+    "parametrisation": "linear",
+    "structure": NoiseStructure(R=[[1.0]]),
+    "P_theta0": 1.0,
+    "P_xtheta0": 0.5,
+}
+
+
 def test_plain_ekf_cross_covariance_decays(seed_model):
     """From P_xtheta0 != 0 the EKF moves theta a little, then freezes: the last
     half of the log changes theta by less than 1e-6 of the first half's motion."""
     z = simulate(seed_model, 0.5, 1.0, 401, x0=[20.0], rng=3)
-    est = estimate_threeom(
-        seed_model,
-        z,
-        Q0=1.0,
-        R0=1.0,
-        x0=[20.0],
-        P0=1.0,
-        parametrisation="linear",
-        structure=NoiseStructure(R=[[1.0]]),
-        P_theta0=1.0,
-        P_xtheta0=0.5,
-        variant="ekf",
-        return_trajectory=True,
-    )
+    est = estimate_threeom(seed_model, z, **SLIDE17_START, variant="ekf", return_trajectory=True)
     q = est.trajectory.theta[:, 0]
     early = abs(q[200] - q[0])
     late = abs(q[-1] - q[200])
@@ -122,18 +122,7 @@ def test_plain_ekf_cross_covariance_decays(seed_model):
 
 def test_theta_moves_with_three_om_from_same_start(seed_model):
     z = simulate(seed_model, 0.5, 1.0, 401, x0=[20.0], rng=3)
-    est = estimate_threeom(
-        seed_model,
-        z,
-        Q0=1.0,
-        R0=1.0,
-        x0=[20.0],
-        P0=1.0,
-        parametrisation="linear",
-        structure=NoiseStructure(R=[[1.0]]),
-        P_theta0=1.0,
-        P_xtheta0=0.5,
-    )
+    est = estimate_threeom(seed_model, z, **SLIDE17_START)
     assert abs(est.Q[0, 0] - 0.5) < 0.3  # learns Q (an EKF stays near 1)
 
 
