@@ -10,7 +10,8 @@ from __future__ import annotations
 from ._autocovariance import sample_autocovariance, theoretical_autocovariance
 from ._crlb import cramer_rao_bound
 from ._estimate import METHODS, estimate
-from ._innovations import SteadyStateGain, innovations, steady_state_gain
+from ._gain import SteadyStateGain, steady_state_gain
+from ._innovations import innovations
 from ._model import CovarianceStructure, LinearModel, NoiseStructure
 from ._result import (
     CMEstimate,
@@ -20,7 +21,7 @@ from ._result import (
     Trajectory,
 )
 from ._simulate import simulate
-from .adapters._common import TuningReport
+from ._tuning import TuningReport
 from .adapters.control import StateSpaceEstimate, estimate_statespace
 from .adapters.filterpy import Tuned, apply_tuning, tune, tune_from_innovations
 from .estimators.cm import (
@@ -32,6 +33,7 @@ from .estimators.cm import (
 )
 from .estimators.threeom import estimate_threeom
 from .exceptions import (
+    BoundaryWarning,
     ConvergenceWarning,
     CovarianceError,
     DataError,
@@ -43,6 +45,8 @@ from .exceptions import (
     ModelError,
     NoiseCovError,
     NoiseCovWarning,
+    ShortLogWarning,
+    TuningWarning,
     UnstableFilterError,
 )
 
@@ -50,6 +54,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "METHODS",
+    "BoundaryWarning",
     "CMEstimate",
     "ConvergenceWarning",
     "CovarianceError",
@@ -67,12 +72,14 @@ __all__ = [
     "NoiseCovEstimate",
     "NoiseCovWarning",
     "NoiseStructure",
+    "ShortLogWarning",
     "StateSpaceEstimate",
     "SteadyStateGain",
     "ThreeOMEstimate",
     "Trajectory",
     "Tuned",
     "TuningReport",
+    "TuningWarning",
     "UnstableFilterError",
     "__version__",
     "apply_tuning",

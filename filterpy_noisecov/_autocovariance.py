@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._innovations import check_filter_gain, closed_loop_matrix
+from ._gain import check_filter_gain, closed_loop_matrix
 from ._linalg import FloatArray, SchurForm
 from ._model import LinearModel
 from ._validation import as_covariance, as_float_array, check_count
@@ -124,6 +124,20 @@ class AutocovarianceMap:
 
         Returns ``(k1, n_lags, p, p)`` and ``(k2, n_lags, p, p)`` arrays.
         """
+        C_Q, C_R, _ = self.contributions(process, measurement)
+        return C_Q, C_R
+
+    def contributions(
+        self, process: FloatArray, measurement: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Like ``__call__``, plus the size each contribution would have if nothing cancelled.
+
+        The third array, ``(k1 + k2,)``, bounds the Frobenius norm of each
+        stacked contribution by the norms of the pieces it is made of
+        (``sum_j ||H Fbar^j|| ||X|| ||H||`` for the Stein solution ``X``, plus the
+        direct ``R`` terms). A contribution far below its bound (round-off
+        level) comes from a matrix the measurements cannot see.
+        """
         G, Kp, H = self.model.G, self.predictor_gain, self.model.H
         k1 = process.shape[0]
         sources = np.concatenate([G @ process @ G.T, Kp @ measurement @ Kp.T], axis=0)
@@ -133,7 +147,18 @@ class AutocovarianceMap:
         C_R[:, 0] += measurement
         if self.n_lags > 1:
             C_R[:, 1:] -= np.einsum("jab,kbc->kjac", self.direct, measurement)
-        return C_Q, C_R
+        reach = _norm2(self.observability).sum() * _norm2(H[None])[0]
+        bounds = np.linalg.norm(P, axis=(1, 2)) * reach
+        direct = 1.0 + _norm2(self.direct).sum() if self.n_lags > 1 else 1.0
+        bounds[k1:] += np.linalg.norm(measurement, axis=(1, 2)) * direct
+        return C_Q, C_R, np.asarray(bounds)
+
+
+def _norm2(stack: FloatArray) -> FloatArray:
+    """Spectral norm of each matrix of a ``(k, a, b)`` stack (0 for empty matrices)."""
+    if stack.size == 0:
+        return np.zeros(stack.shape[0])
+    return np.asarray(np.linalg.norm(stack, ord=2, axis=(1, 2)))
 
 
 def theoretical_autocovariance(

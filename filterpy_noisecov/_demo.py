@@ -17,7 +17,7 @@ from ._simulate import simulate
 from .estimators.cm import estimate_cm
 from .estimators.threeom import estimate_threeom
 from .examples import PAPER_TABLE, seed_example
-from .exceptions import DivergenceWarning, IndefiniteEstimateWarning
+from .exceptions import DivergenceWarning, IndefiniteEstimateWarning, ShortLogWarning
 
 #: Each row: (label, paper row or None, estimator on (model, z, x0)).
 Row = tuple[str, str | None, Callable[[Any, np.ndarray, np.ndarray], NoiseCovEstimate]]
@@ -25,8 +25,9 @@ Row = tuple[str, str | None, Callable[[Any, np.ndarray, np.ndarray], NoiseCovEst
 
 def _cm(gain: float) -> Callable[[Any, np.ndarray, np.ndarray], NoiseCovEstimate]:
     def run(model: Any, z: np.ndarray, x0: np.ndarray) -> NoiseCovEstimate:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings():  # the table is about the unconstrained spread
             warnings.simplefilter("ignore", IndefiniteEstimateWarning)
+            warnings.simplefilter("ignore", ShortLogWarning)
             return estimate_cm(model, z, filter_gain=[[gain]], x0=x0, constraint="none")
 
     return run
@@ -36,8 +37,9 @@ def _threeom(
     q0: float, r0: float, variant: str = "3-om"
 ) -> Callable[[Any, np.ndarray, np.ndarray], NoiseCovEstimate]:
     def run(model: Any, z: np.ndarray, x0: np.ndarray) -> NoiseCovEstimate:
-        with warnings.catch_warnings():  # diverged runs are counted in the table instead
-            warnings.simplefilter("ignore", DivergenceWarning)
+        with warnings.catch_warnings():  # diverged runs are counted in the table instead,
+            warnings.simplefilter("ignore", DivergenceWarning)  # and the spread is the table
+            warnings.simplefilter("ignore", ShortLogWarning)
             return estimate_threeom(model, z, Q0=q0, R0=r0, x0=x0, P0=1.0, variant=variant)  # type: ignore[arg-type]
 
     return run
@@ -189,7 +191,9 @@ def plot_slide17(path: str | Path, *, n_runs: int = 200, rng: int = 2009) -> Pat
     fig, ax = plt.subplots(figsize=(7, 4))
     steps = np.arange(ex.n_samples)
     for variant, colour, label in (("ekf", "tab:red", "plain EKF"), ("3-om", "tab:blue", "3-OM")):
-        est = estimate_threeom(ex.model, z, variant=variant, **common)  # type: ignore[arg-type]
+        with warnings.catch_warnings():  # the EKF learns nothing: that is the figure's point
+            warnings.simplefilter("ignore", ShortLogWarning)
+            est = estimate_threeom(ex.model, z, variant=variant, **common)  # type: ignore[arg-type]
         assert est.trajectory is not None
         q = np.exp(est.trajectory.theta[:, :, 0])
         ax.plot(steps, q[0], color=colour, alpha=0.35, lw=0.8)

@@ -9,7 +9,13 @@ from numpy.typing import ArrayLike
 from ._model import LinearModel, NoiseStructure
 from ._parametrisation import Parametrisation
 from ._result import NoiseCovEstimate
-from .estimators.cm import DEFAULT_RANK_RTOL, Constraint, estimate_cm
+from .estimators.cm import (
+    DEFAULT_MAX_ITERATIONS,
+    DEFAULT_RANK_RTOL,
+    DEFAULT_TOLERANCE,
+    Constraint,
+    estimate_cm,
+)
 from .estimators.threeom import Variant, estimate_threeom
 from .exceptions import ModelError
 
@@ -18,7 +24,17 @@ METHODS = ("cm", "threeom", "ekf")
 
 _COMMON = {"Q0", "R0", "inputs", "x0", "structure"}
 _OPTIONS = {
-    "cm": _COMMON | {"filter_gain", "n_lags", "burn_in", "constraint", "rank_rtol"},
+    "cm": _COMMON
+    | {
+        "filter_gain",
+        "n_lags",
+        "burn_in",
+        "constraint",
+        "rank_rtol",
+        "refine",
+        "max_iterations",
+        "tolerance",
+    },
     "threeom": _COMMON
     | {"P0", "parametrisation", "P_theta0", "P_xtheta0", "Q_theta", "variant", "return_trajectory"},
     "ekf": _COMMON
@@ -41,6 +57,9 @@ def estimate(
     burn_in: int | None = None,
     constraint: Constraint | None = None,
     rank_rtol: float | None = None,
+    refine: bool | None = None,
+    max_iterations: int | None = None,
+    tolerance: float | None = None,
     P0: ArrayLike | None = None,
     parametrisation: Parametrisation | None = None,
     P_theta0: ArrayLike | None = None,
@@ -68,7 +87,7 @@ def estimate(
     Q0, R0, inputs, x0, structure
         Initial guesses, known inputs, filter start and free elements; see the
         per-method functions.
-    filter_gain, n_lags, burn_in, constraint, rank_rtol
+    filter_gain, n_lags, burn_in, constraint, rank_rtol, refine, max_iterations, tolerance
         Options of the correlation method (:func:`estimate_cm`).
     P0, parametrisation, P_theta0, P_xtheta0, Q_theta, variant, return_trajectory
         Options of the recursive estimators (:func:`estimate_threeom`).
@@ -111,6 +130,9 @@ def estimate(
             "burn_in": burn_in,
             "constraint": constraint,
             "rank_rtol": rank_rtol,
+            "refine": refine,
+            "max_iterations": max_iterations,
+            "tolerance": tolerance,
             "P0": P0,
             "parametrisation": parametrisation,
             "P_theta0": P_theta0,
@@ -142,6 +164,9 @@ def estimate(
             structure=structure,
             constraint="psd" if constraint is None else constraint,
             rank_rtol=DEFAULT_RANK_RTOL if rank_rtol is None else rank_rtol,
+            refine=False if refine is None else refine,
+            max_iterations=DEFAULT_MAX_ITERATIONS if max_iterations is None else max_iterations,
+            tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance,
         )
     if Q0 is None or R0 is None:
         raise ModelError(f"method={method!r} needs initial guesses Q0 and R0.")

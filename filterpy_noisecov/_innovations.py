@@ -1,126 +1,15 @@
-"""Steady-state Kalman gains and fixed-gain innovation sequences.
-
-Gain forms (see the Theory docs): the *filter* gain ``L`` (filterpy's ``K``)
-updates ``x[k|k] = x[k|k-1] + L e[k]``; the *predictor* gain ``K_p = F L`` (what
-``control.dlqe`` returns) propagates ``x[k+1|k] = F x[k|k-1] + K_p e[k]``.
-"""
+"""Fixed-gain innovation sequences (the filter kernels CM and the diagnostics run on)."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike
 
-from ._linalg import FloatArray, SchurForm, right_multiply, spectral_radius
+from ._gain import check_filter_gain
+from ._linalg import FloatArray, SchurForm, right_multiply
 from ._model import LinearModel
-from ._validation import as_covariance, as_float_array, as_matrix, as_time_series
-from .exceptions import DimensionError, ModelError, UnstableFilterError
-
-
-class SteadyStateGain(NamedTuple):
-    """Steady-state Kalman filter for given noise covariances.
-
-    Attributes
-    ----------
-    filter_gain : (n, p) array
-        ``L = P H^T S^-1`` (filterpy's ``K``).
-    predictor_gain : (n, p) array
-        ``K_p = F L`` (``control.dlqe``'s gain).
-    prior_covariance : (n, n) array
-        ``P = Cov(x[k] - x[k|k-1])``, the stabilising DARE solution.
-    posterior_covariance : (n, n) array
-        ``Cov(x[k] - x[k|k]) = (I - L H) P``.
-    innovation_covariance : (p, p) array
-        ``S = H P H^T + R``.
-    """
-
-    filter_gain: FloatArray
-    predictor_gain: FloatArray
-    prior_covariance: FloatArray
-    posterior_covariance: FloatArray
-    innovation_covariance: FloatArray
-
-
-def steady_state_gain(model: LinearModel, Q: ArrayLike, R: ArrayLike) -> SteadyStateGain:
-    """Steady-state Kalman gain of ``model`` for noise covariances ``(Q, R)``.
-
-    Solves the filter DARE ``P = F P F^T - F P H^T (H P H^T + R)^-1 H P F^T + G Q G^T``.
-
-    Parameters
-    ----------
-    model : LinearModel
-        Discrete-time model.
-    Q : (g, g) array_like
-        Process-noise covariance (PSD) in the coordinates of ``model.G``.
-    R : (p, p) array_like
-        Measurement-noise covariance (positive definite).
-
-    Returns
-    -------
-    SteadyStateGain
-
-    Raises
-    ------
-    CovarianceError
-        ``Q`` not symmetric PSD or ``R`` not symmetric positive definite.
-    ModelError
-        No stabilising solution exists (e.g. an unstable mode that is not
-        detectable through ``H`` or not excited by ``G Q G^T``).
-
-    Examples
-    --------
-    >>> from filterpy_noisecov import LinearModel, steady_state_gain
-    >>> gain = steady_state_gain(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0)
-    >>> P = float(gain.prior_covariance[0, 0])
-    >>> bool(abs(P - (0.81 * P - 0.81 * P**2 / (P + 1) + 0.5)) < 1e-12)  # the scalar DARE
-    True
-    >>> round(float(gain.filter_gain[0, 0]), 4), round(float(gain.predictor_gain[0, 0]), 4)
-    (0.4678, 0.421)
-    """
-    model.require_discrete("a steady-state Kalman gain")
-    model.require_time_invariant("a steady-state Kalman gain")
-    Q_arr = as_covariance(Q, "Q", model.n_noise)
-    R_arr = as_covariance(R, "R", model.n_outputs, positive_definite=True)
-    F, H, G = model.F, model.H, model.G
-    try:
-        P = scipy.linalg.solve_discrete_are(F.T, H.T, G @ Q_arr @ G.T, R_arr)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise ModelError(
-            f"no stabilising steady-state Kalman gain exists for these Q and R ({exc}); "
-            "check that every unstable mode of F is observable through H and excited by G Q G^T."
-        ) from exc
-    P = 0.5 * (P + P.T)
-    S = H @ P @ H.T + R_arr
-    S = 0.5 * (S + S.T)
-    L = np.linalg.solve(S, H @ P).T
-    posterior = (np.eye(model.n_states) - L @ H) @ P
-    return SteadyStateGain(L, F @ L, P, 0.5 * (posterior + posterior.T), S)
-
-
-def closed_loop_matrix(model: LinearModel, filter_gain: FloatArray) -> FloatArray:
-    """Prediction-error dynamics ``Fbar = F - K_p H = F (I - L H)``."""
-    return np.asarray(model.F @ (np.eye(model.n_states) - filter_gain @ model.H))
-
-
-def check_filter_gain(model: LinearModel, filter_gain: ArrayLike) -> FloatArray:
-    """Validate a filter-form gain's shape and the stability of ``F - K_p H``."""
-    model.require_time_invariant("a fixed-gain innovation filter")
-    L = as_matrix(filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True)
-    rho = spectral_radius(closed_loop_matrix(model, L))
-    if rho >= 1.0:
-        if not np.any(L):
-            raise UnstableFilterError(
-                f"the K = 0 predictor needs a stable F, but rho(F) = {rho:.6g} >= 1; "
-                "pass a stabilising filter_gain, or Q0 and R0 so the steady-state gain is used."
-            )
-        raise UnstableFilterError(
-            f"the innovation filter is unstable: rho(F - K_p H) = {rho:.6g} >= 1 with "
-            "K_p = F @ filter_gain; pass a stabilising filter-form gain (e.g. from "
-            "steady_state_gain(model, Q0, R0).filter_gain)."
-        )
-    return L
+from ._validation import as_float_array, as_time_series
+from .exceptions import DimensionError
 
 
 def as_inputs(model: LinearModel, inputs: ArrayLike | None, measurements: FloatArray) -> FloatArray:

@@ -50,10 +50,13 @@ class IdentifiabilityReport:
     parameter_names : tuple of str
         Names of the free parameters, in ``theta`` order.
     null_space : (k, d) ndarray
-        Unit directions in parameter space that the data cannot see
-        (``d = k - rank``); empty when identifiable.
+        Orthonormal basis of the directions in parameter space that the data
+        cannot see (``d = k - rank``); empty when identifiable.
     rtol : float
         Relative singular-value threshold used for the rank.
+    negligible : tuple of str
+        Parameters whose design column is at round-off level: they have no
+        effect on the measurements at all.
     """
 
     identifiable: bool
@@ -64,6 +67,7 @@ class IdentifiabilityReport:
     parameter_names: tuple[str, ...]
     null_space: FloatArray
     rtol: float
+    negligible: tuple[str, ...] = ()
 
     def describe_null_space(self, max_terms: int = 6) -> list[str]:
         """Each invisible direction as a readable combination, e.g. ``'0.71*Q[0,0] - 0.71*R[0,0]'``.
@@ -98,6 +102,7 @@ class IdentifiabilityReport:
                     "parameter_names": list(self.parameter_names),
                     "null_space": self.describe_null_space(),
                     "rtol": self.rtol,
+                    "negligible": list(self.negligible),
                 }
             )
         )
@@ -138,6 +143,20 @@ class NoiseCovEstimate:
         coordinates, e.g. log-variances for 3-OM).
     n_samples : int
         Samples per log.
+    entry_names : tuple of str
+        Names of the free entries of ``Q`` and ``R`` (for basis structures: the
+        basis coefficients), the same for every method.
+    entries : (k,) or (n_runs, k) ndarray
+        Their values (equal to ``theta`` for the correlation method).
+    parameter_covariance : (k, k) or (n_runs, k, k) ndarray
+        Covariance of ``entries`` (NaN where it was not computed; see
+        ``notes``): CM from Bartlett's formula, 3-OM from its own ``P_theta``.
+    on_boundary : bool or (n_runs,) ndarray
+        True where ``Q`` or ``R`` has a zero eigenvalue (the PSD constraint was
+        active); :meth:`boundary_directions` gives the eigenvectors.
+    notes : tuple of str
+        Anything the caller should know that is not an error (e.g. skipped
+        standard errors).
     """
 
     Q: FloatArray
@@ -148,8 +167,20 @@ class NoiseCovEstimate:
     parameter_names: tuple[str, ...]
     theta: FloatArray
     n_samples: int
+    entry_names: tuple[str, ...]
+    entries: FloatArray
+    parameter_covariance: FloatArray
+    on_boundary: Any
+    notes: tuple[str, ...]
 
-    _array_fields: ClassVar[tuple[str, ...]] = ("Q", "R", "theta")
+    _array_fields: ClassVar[tuple[str, ...]] = (
+        "Q",
+        "R",
+        "theta",
+        "entries",
+        "parameter_covariance",
+        "on_boundary",
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
@@ -167,29 +198,88 @@ class NoiseCovEstimate:
         """Number of runs of a batched estimate (``None`` for a single log)."""
         return int(self.Q.shape[0]) if self.batched else None
 
+    @property
+    def standard_errors(self) -> FloatArray:
+        """Standard errors of ``entries``: the square roots of the covariance's diagonal."""
+        diag = np.diagonal(self.parameter_covariance, axis1=-2, axis2=-1)
+        return np.asarray(np.sqrt(np.maximum(diag, 0.0)))
+
+    def boundary_directions(self, run: int | None = None) -> dict[str, FloatArray]:
+        """Unit eigenvectors of ``Q`` and ``R`` whose eigenvalues sit at zero.
+
+        Parameters
+        ----------
+        run : int, optional
+            Which run of a batched estimate.
+
+        Returns
+        -------
+        dict
+            ``{"Q": (g, d_q) array, "R": (p, d_r) array}`` (``d = 0``: none).
+        """
+        from ._uncertainty import boundary_mask
+
+        if self.batched and run is None:
+            raise ValueError("pass run=... for a batched estimate.")
+        Q = self.Q if run is None else self.Q[run]
+        R = self.R if run is None else self.R[run]
+        se = self.standard_errors if run is None else self.standard_errors[run]
+        out = {}
+        for name, matrix in (("Q", Q), ("R", R)):
+            entries = [i for i, n in enumerate(self.entry_names) if n.startswith(name)]
+            scale = np.array(float(np.nanmax(se[entries], initial=0.0)))
+            mask = boundary_mask(matrix, scale)
+            out[name] = np.asarray(np.linalg.eigh(matrix)[1][:, mask])
+        return out
+
     def _parameter_lines(self) -> list[str]:
-        theta = np.atleast_2d(self.theta)
+        entries = np.atleast_2d(self.entries)
+        se = np.atleast_2d(self.standard_errors)
         lines = []
         if self.batched:
-            finite = theta[np.all(np.isfinite(theta), axis=1)]
-            lines.append(f"  runs: {theta.shape[0]}; parameter mean (std) across runs:")
-            spread = finite.std(axis=0, ddof=1) if finite.shape[0] > 1 else np.zeros(theta.shape[1])
-            mean = finite.mean(axis=0) if finite.shape[0] else np.full(theta.shape[1], np.nan)
-            for i, name in enumerate(self.parameter_names):
-                lines.append(f"    {name:>16s} = {mean[i]:.6g} ({spread[i]:.3g})")
+            finite = entries[np.all(np.isfinite(entries), axis=1)]
+            lines.append(
+                f"  runs: {entries.shape[0]}; mean (std across runs) [mean standard error]:"
+            )
+            spread = (
+                finite.std(axis=0, ddof=1) if finite.shape[0] > 1 else np.zeros(entries.shape[1])
+            )
+            mean = finite.mean(axis=0) if finite.shape[0] else np.full(entries.shape[1], np.nan)
+            mean_se = np.nanmean(se, axis=0) if np.any(np.isfinite(se)) else se[0]
+            for i, name in enumerate(self.entry_names):
+                lines.append(
+                    f"    {name:>16s} = {mean[i]:.6g} ({spread[i]:.3g}) [{mean_se[i]:.3g}]"
+                )
         else:
-            for i, name in enumerate(self.parameter_names):
-                lines.append(f"    {name:>16s} = {theta[0, i]:.6g}")
+            lines.append("  estimate (standard error):")
+            for i, name in enumerate(self.entry_names):
+                lines.append(f"    {name:>16s} = {entries[0, i]:.6g} ({se[0, i]:.3g})")
         return lines
 
     def _extra_lines(self) -> list[str]:
         return []
+
+    def _boundary_lines(self) -> list[str]:
+        flags = np.atleast_1d(self.on_boundary)
+        if not np.any(flags):
+            return []
+        if self.batched:
+            return [f"  ON THE BOUNDARY (a zero eigenvalue of Q or R) in {int(flags.sum())} run(s)"]
+        dirs = self.boundary_directions()
+        described = "; ".join(
+            f"{name} along {np.array2string(v[:, i], precision=3)}"
+            for name, v in dirs.items()
+            for i in range(v.shape[1])
+        )
+        return [f"  ON THE BOUNDARY: zero eigenvalue of {described}"]
 
     def summary(self) -> str:
         """Readable multi-line report of the estimate and its diagnostics."""
         lines = [f"Noise covariance estimate: {self.method} ({self.variant})"]
         lines += self._extra_lines()
         lines += self._parameter_lines()
+        lines += self._boundary_lines()
+        lines += [f"  note: {note}" for note in self.notes]
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -200,6 +290,7 @@ class NoiseCovEstimate:
                 continue  # described by parameter_names and options
             value = getattr(self, f.name)
             data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
+        data["standard_errors"] = self.standard_errors
         return dict(_jsonable(data))
 
 
@@ -231,6 +322,13 @@ class CMEstimate(NoiseCovEstimate):
     identifiability : IdentifiabilityReport
     structure : ResolvedStructure
         The parametrisation of ``Q`` and ``R`` that was fitted.
+    passes : int
+        Estimation passes (more than one when refined).
+    refinement_converged : bool or None
+        True when the last pass moved no parameter by more than the tolerance
+        (in standard errors); None when not refined.
+    pass_history : tuple of ndarray
+        ``theta`` after each pass.
     """
 
     Q_unconstrained: FloatArray
@@ -246,6 +344,9 @@ class CMEstimate(NoiseCovEstimate):
     fitted_autocovariance: FloatArray
     identifiability: IdentifiabilityReport
     structure: Any = field(repr=False)
+    passes: int = 1
+    refinement_converged: bool | None = None
+    pass_history: tuple[FloatArray, ...] = ()
 
     _array_fields: ClassVar[tuple[str, ...]] = (
         "Q_unconstrained",
@@ -263,6 +364,11 @@ class CMEstimate(NoiseCovEstimate):
         lines = [
             f"  samples per log {self.n_samples}, burn-in {self.burn_in}, used {self.n_used}, "
             f"lags 0..{self.n_lags - 1}",
+        ]
+        if self.refinement_converged is not None:
+            state = "converged" if self.refinement_converged else "NOT converged"
+            lines.append(f"  refined: {self.passes} estimation pass(es), {state}")
+        lines += [
             f"  identifiability: rank {ident.rank}/{ident.n_parameters}, "
             f"condition number {ident.condition_number:.3g}",
             f"  constraint: {self.options.get('constraint')}",
@@ -324,6 +430,8 @@ class ThreeOMEstimate(NoiseCovEstimate):
         changing ``theta_hat``; a diagnostic, not the exact likelihood).
     trajectory : Trajectory or None
         ``theta_hat`` and ``P_theta`` after every measurement, on request.
+    innovation_covariance : (p, p) or (n_runs, p, p) ndarray
+        ``S = H P_x H^T + R`` at the last measurement (NaN for diverged runs).
     """
 
     theta_covariance: FloatArray
@@ -331,12 +439,14 @@ class ThreeOMEstimate(NoiseCovEstimate):
     diverged_at: np.ndarray[Any, np.dtype[np.int64]]
     log_likelihood: FloatArray
     trajectory: Trajectory | None
+    innovation_covariance: FloatArray
 
     _array_fields: ClassVar[tuple[str, ...]] = (
         "theta_covariance",
         "diverged",
         "diverged_at",
         "log_likelihood",
+        "innovation_covariance",
     )
 
     @property
@@ -354,10 +464,4 @@ class ThreeOMEstimate(NoiseCovEstimate):
         n_div = int(np.count_nonzero(self.diverged))
         if n_div:
             lines.append(f"  WARNING: diverged in {n_div} run(s) (Q, R set to NaN there)")
-        if not self.batched:
-            se = self.theta_standard_errors
-            lines.append(
-                "  theta standard errors: "
-                + ", ".join(f"{n} {v:.3g}" for n, v in zip(self.parameter_names, se, strict=True))
-            )
         return lines

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from . import __version__
 
@@ -76,59 +76,112 @@ def build_parser() -> argparse.ArgumentParser:
         "--r-structure", default="full", choices=("full", "diagonal"), help="R structure"
     )
     est.add_argument(
+        "--n-lags", type=_count(1), default=None, help="autocovariance lags (default: n + 1)"
+    )
+    est.add_argument(
+        "--burn-in", type=_count(0), default=None, help="innovations dropped at the start"
+    )
+    est.add_argument(
+        "--max-iterations", type=_count(1), default=5, help="most refinement passes (5)"
+    )
+    est.add_argument(
+        "--tolerance",
+        type=_positive_float,
+        default=0.25,
+        help="refinement stops below this many standard errors (0.25)",
+    )
+    est.add_argument(
         "--json", metavar="FILE", help="write the result as JSON to FILE ('-' = stdout)"
     )
     return parser
+
+
+def _count(minimum: int) -> Callable[[str], int]:
+    """argparse type: an integer >= minimum."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from exc
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from exc
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+#: How the fixes of an unidentifiable structure are spelled for the command line.
+CLI_VOCABULARY_TEXT = {
+    "more_lags": "more lags (--n-lags {n_lags})",
+    "diagonal": "a diagonal {symbol} (--{lower}-structure diagonal)",
+    "diagonal_both": "diagonal Q and R (--q-structure diagonal --r-structure diagonal)",
+    "drop_inputs": "a G with one column fewer in the model file ({names})",
+    "fix": "{names} fixed at {values} (not available from the command line: use the Python API "
+    "with a NaN-pattern structure)",
+    "known": "{symbol} known (not available from the command line: use the Python API)",
+}
 
 
 def _estimate_command(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ._files import read_data, read_model
+    from ._identifiability import Vocabulary
     from ._model import NoiseStructure
+    from ._result import NoiseCovEstimate
     from .adapters._common import run_estimator
     from .estimators.cm import estimate_cm
     from .exceptions import NoiseCovError
 
+    vocabulary = Vocabulary(**CLI_VOCABULARY_TEXT)
     try:
         model, extras = read_model(args.model)
         z, u = read_data(args.data, model)
         structure = NoiseStructure(Q=args.q_structure, R=args.r_structure)
-        Q0 = extras.get("Q0", np.eye(model.n_noise))
-        R0 = extras.get("R0", np.eye(model.n_outputs))
-        payload: dict[str, object]
+        est: NoiseCovEstimate
         if args.method == "cm" and "filter_gain" in extras:
-            result_cm = estimate_cm(
-                model, z, filter_gain=extras["filter_gain"], inputs=u, structure=structure
+            est = estimate_cm(
+                model,
+                z,
+                filter_gain=extras["filter_gain"],
+                inputs=u,
+                structure=structure,
+                n_lags=args.n_lags,
+                burn_in=args.burn_in,
             )
-            text, payload = result_cm.summary(), result_cm.to_dict()
         else:
-            found = run_estimator(
+            est = run_estimator(
                 model,
                 z,
                 args.method,
-                Q0,
-                R0,
+                extras.get("Q0", np.eye(model.n_noise)),
+                extras.get("R0", np.eye(model.n_outputs)),
                 inputs=u,
                 x0=None,
                 P0=None,
                 structure=structure,
-                max_iterations=5,
-                tolerance=0.25,
-                n_lags=None,
-                burn_in=None,
+                max_iterations=args.max_iterations,
+                tolerance=args.tolerance,
+                n_lags=args.n_lags,
+                burn_in=args.burn_in,
                 constraint="psd",
-                advice="Use --q-structure diagonal, or a G with fewer columns in the model file.",
+                vocabulary=vocabulary,
             )
-            text = found.estimate.summary() + f"\n  estimation passes: {found.iterations}"
-            payload = found.estimate.to_dict() | {
-                "iterations": found.iterations,
-                "standard_errors": found.standard_errors.tolist(),
-            }
     except NoiseCovError as exc:
         print(f"noisecov: {exc}", file=sys.stderr)
         return 2
-    return _emit(text, payload, args.json)
+    return _emit(est.summary(), est.to_dict(), args.json)
 
 
 def _progress_bar(done: int, total: int, label: str) -> None:

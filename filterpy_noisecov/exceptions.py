@@ -7,7 +7,10 @@ details.
 
 from __future__ import annotations
 
+from typing import Any
+
 __all__ = [
+    "BoundaryWarning",
     "ConvergenceWarning",
     "CovarianceError",
     "DataError",
@@ -19,6 +22,8 @@ __all__ = [
     "ModelError",
     "NoiseCovError",
     "NoiseCovWarning",
+    "ShortLogWarning",
+    "TuningWarning",
     "UnstableFilterError",
 ]
 
@@ -48,7 +53,32 @@ class CovarianceError(NoiseCovError):
 
 
 class IdentifiabilityError(NoiseCovError):
-    """The requested noise parameters cannot be told apart from the data."""
+    """The requested noise parameters cannot be told apart from the data.
+
+    Attributes
+    ----------
+    report : IdentifiabilityReport or None
+        The rank test that failed (rank, invisible directions).
+    hints : tuple
+        The structure changes that were checked to be identifiable, as
+        ``Hint`` records (the message spells them out).
+    context : dict
+        What an adapter needs to re-check its own fixes (model, structure,
+        filter gain, lags).
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        report: Any = None,
+        hints: tuple[Any, ...] = (),
+        context: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.report = report
+        self.hints = hints
+        self.context = {} if context is None else context
 
 
 class NoiseCovWarning(UserWarning):
@@ -57,6 +87,23 @@ class NoiseCovWarning(UserWarning):
 
 class IndefiniteEstimateWarning(NoiseCovWarning):
     """An unconstrained estimate of Q or R has a negative eigenvalue."""
+
+
+class BoundaryWarning(NoiseCovWarning):
+    """The PSD-constrained estimate has a zero eigenvalue of Q or R (it sits on the boundary).
+
+    The data are consistent with zero in that direction, but a filter needs
+    ``R > 0`` and a stabilising gain; the tuning adapters write back a floored
+    copy and report the floor.
+    """
+
+
+class ShortLogWarning(NoiseCovWarning):
+    """A parameter's standard error is larger than half its size: the log is too short."""
+
+
+class TuningWarning(NoiseCovWarning):
+    """The tuned filter needed a floor to be usable, or fails the innovation tests."""
 
 
 class ConvergenceWarning(NoiseCovWarning):

@@ -16,6 +16,7 @@ from filterpy_noisecov import (
     IndefiniteEstimateWarning,
     LinearModel,
     NoiseStructure,
+    ShortLogWarning,
     cm_parameter_covariance,
     default_n_lags,
     estimate_cm,
@@ -40,6 +41,7 @@ def real_solve(model, C, filter_gain, structure):
 def real_fit(model, z, filter_gain, structure):
     with warnings.catch_warnings():  # unconstrained on purpose: the properties are linear
         warnings.simplefilter("ignore", IndefiniteEstimateWarning)
+        warnings.simplefilter("ignore", ShortLogWarning)  # 600 samples of a random system
         est = estimate_cm(
             model, z, filter_gain=filter_gain, structure=structure, constraint="none", burn_in=50
         )

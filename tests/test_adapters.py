@@ -7,11 +7,14 @@ from filterpy.common import Q_discrete_white_noise, Saver
 from filterpy.kalman import KalmanFilter
 
 from filterpy_noisecov import (
+    BoundaryWarning,
+    ConvergenceWarning,
     DataError,
     DimensionError,
     IdentifiabilityError,
     LinearModel,
     ModelError,
+    TuningWarning,
     apply_tuning,
     cm_parameter_covariance,
     estimate,
@@ -23,6 +26,8 @@ from filterpy_noisecov import (
     tune_from_innovations,
 )
 from filterpy_noisecov.diagnostics import whiteness
+
+from .helpers import expect_warnings
 
 
 def snapshot(kf):
@@ -98,7 +103,11 @@ def test_failed_tuning_leaves_the_filter_unchanged(two_state_logs):
     F, H, Q, R, z = two_state_logs
     kf = make_filter(F, H[:1], Q, R[:1, :1])  # one output: a full Q is not identifiable
     before = snapshot(kf)
-    with pytest.raises(IdentifiabilityError, match="q_structure='diagonal', 'scale'"):
+    with pytest.raises(
+        IdentifiabilityError,
+        match=r"Fix \(each checked to be identifiable\): a diagonal Q \(q_structure='diagonal'\)"
+        r".*q_structure='scale'",
+    ):
         tune(kf, z[:, :1])
     assert_unchanged(kf, before)
 
@@ -129,15 +138,44 @@ def test_measurement_formats_and_saver(two_state_logs):
     b = tune(kf, columns).estimate
     assert np.allclose(a.Q, b.Q) and np.allclose(a.R, b.R)
 
-    class FakeSaver(Saver):
-        def __init__(self, zs):  # a Saver filled by hand, as after a filterpy run
-            self.__dict__["z"] = list(zs)
-
-    c = tune(kf, FakeSaver(columns)).estimate
-    assert np.allclose(a.Q, c.Q)
     columns[17] = None
     with pytest.raises(DataError, match=r"zs\[17\] is None \(a missing measurement\).*zs\[:17\]"):
         tune(kf, columns)
+
+
+def test_a_saver_starts_the_log_at_its_first_prior():
+    """A Saver filled by running the filter leaves kf.x at the *final* state: tuning from
+    kf.x biased var by 65 % (the issue); the Saver's x_prior[0] is the right start."""
+    dt = 0.5
+    F = np.array([[1.0, dt], [0.0, 1.0]])
+    H = np.array([[1.0, 0.0]])
+    G = np.array([[dt**2 / 2], [dt]])
+    rng = np.random.default_rng(3)
+    x0 = np.array([400.0, 30.0])  # a target far from the origin, moving fast
+    zs = simulate(LinearModel(F, H, G=G), [[0.8]], [[4.0]], 3000, x0=x0, rng=rng)
+    kf = make_filter(F, H, Q_discrete_white_noise(2, dt=dt, var=8.0), np.array([[0.4]]))
+    kf.x = np.array([[400.0], [30.0]])
+    start = copy.deepcopy(kf)
+    saver = Saver(kf)
+    for zk in zs:
+        kf.predict()
+        kf.update(zk)
+        saver.save()
+    assert abs(kf.x[0, 0] - 400.0) > 1000  # the filter has moved on
+    from_saver = tune(kf, saver, q_structure="scale").estimate
+    first_prior = copy.deepcopy(start)
+    first_prior.x, first_prior.P = saver.x_prior[0], saver.P_prior[0]
+    from_prior = tune(first_prior, zs, q_structure="scale").estimate
+    assert np.allclose(from_saver.q_scale, from_prior.q_scale, rtol=1e-12)
+    assert abs(8.0 * from_saver.q_scale - 0.8) < 4 * 8.0 * from_saver.standard_errors[0]
+    final_state = copy.deepcopy(kf)  # what tune(kf, saver) used to start from: far off,
+    with expect_warnings(ConvergenceWarning, TuningWarning):  # and now it is flagged
+        wrong = tune(final_state, np.array(saver.z), q_structure="scale").estimate
+    assert abs(8.0 * wrong.q_scale - 0.8) > 4 * 8.0 * wrong.standard_errors[0]
+    bare = Saver(kf, ignore=("x_prior",))
+    bare.save()
+    with pytest.raises(DataError, match=r"a Saver without the filter's priors \(x_prior\)"):
+        tune(kf, bare)
 
 
 def test_tune_with_control_inputs():
@@ -159,8 +197,13 @@ def test_tune_with_control_inputs():
 def test_threeom_method_in_tune(two_state_logs):
     F, H, _, _, z = two_state_logs
     kf = make_filter(F, H, np.eye(2), np.eye(2))
-    _, report = tune(kf, z[:5000], method="threeom", q_structure="diagonal", r_structure="diagonal")
+    _, report = tune(kf, z[:5000], method="threeom")
     assert report.estimate.method == "threeom" and report.Q.shape == (2, 2)
+    assert report.after is not None and report.after.white
+    # the truth has correlated Q and R: forcing both diagonal leaves coloured innovations,
+    # and the tuned filter says so instead of passing for a good one
+    with pytest.warns(TuningWarning, match=r"innovations on the log are not white"):
+        tune(kf, z[:5000], method="threeom", q_structure="diagonal", r_structure="diagonal")
 
 
 def test_logged_innovations_agree_with_the_rerun_path(two_state_logs):
@@ -233,7 +276,7 @@ def test_measurement_errors(two_state_logs):
         tune(kf, z[:1000], us=np.ones((1000, 1)))
     with pytest.raises(ModelError, match="method must be 'cm' or 'threeom'"):
         tune(kf, z[:1000], method="mle")
-    with pytest.raises(ModelError, match="max_iterations must be >= 1"):
+    with pytest.raises(DimensionError, match="max_iterations must be a positive integer, got 0"):
         tune(kf, z[:1000], max_iterations=0)
     kf.Q = np.zeros((2, 2))
     with pytest.raises(ModelError, match=r"q_structure='scale' needs a nonzero kf.Q"):
@@ -319,10 +362,16 @@ def test_time_response_data_is_transposed(plant):
     w = rng.standard_normal(n) * np.sqrt(Q[0, 0])
     resp = control.forced_response(truth_sys, T=np.arange(n) * 0.1, U=np.vstack([u[:n, 0], w]))
     assert resp.outputs.shape == (2, n)
-    est = estimate_statespace(
-        sys, resp, inputs=u[:n], disturbance_inputs=["w"], r_structure="diagonal", burn_in=10
-    )
+    # The response has no measurement noise at all: R's estimate is zero, a boundary answer,
+    # and with both states measured exactly the first output's innovation is zero up to the
+    # floor, so the tuned filter's innovations are not white and it says so.
+    with expect_warnings(BoundaryWarning, TuningWarning):
+        est = estimate_statespace(
+            sys, resp, inputs=u[:n], disturbance_inputs=["w"], r_structure="diagonal", burn_in=10
+        )
     assert est.Q.shape == (1, 1) and est.R.shape == (2, 2)
+    assert est.estimate.on_boundary and np.all(np.linalg.eigvalsh(est.R) > 0)  # floored
+    assert any("R's eigenvalues were raised" in line for line in est.report.adjustments)
 
 
 def test_continuous_system_needs_dt_and_uses_van_loan():

@@ -1,4 +1,5 @@
 import json
+import re
 import warnings
 
 import numpy as np
@@ -7,6 +8,7 @@ from hypothesis import assume, event, given
 from scipy.optimize import lsq_linear, minimize
 
 from filterpy_noisecov import (
+    BoundaryWarning,
     DataError,
     DimensionError,
     IdentifiabilityError,
@@ -14,6 +16,7 @@ from filterpy_noisecov import (
     LinearModel,
     ModelError,
     NoiseStructure,
+    ShortLogWarning,
     UnstableFilterError,
     default_n_lags,
     estimate,
@@ -27,7 +30,7 @@ from filterpy_noisecov._linalg import project_psd
 from filterpy_noisecov.estimators.cm import cm_design
 from filterpy_noisecov.testing import strategies as nst
 
-from .helpers import readonly_copy
+from .helpers import expect_warnings, readonly_copy
 
 
 def kronecker_design(model, L, n_lags, structure):
@@ -104,8 +107,8 @@ def test_rank_test_names_the_invisible_direction():
     C = theoretical_autocovariance(model, 0.5, 1.0, filter_gain=[[0.0]], n_lags=3)
     with pytest.raises(
         IdentifiabilityError,
-        match=r"rank 1 for 2 parameters: the autocovariances do not change along "
-        r"0.71\*Q\[0,0\] - 0.71\*R\[0,0\]",
+        match=r"rank 1 for 2 parameters. The autocovariances do not change along "
+        r"0.71\*Q\[0,0\] - 0.71\*R\[0,0\]\. Fix \(each checked to be identifiable\): R known",
     ):
         estimate_cm_from_autocovariance(model, C, filter_gain=[[0.0]])
 
@@ -113,12 +116,17 @@ def test_rank_test_names_the_invisible_direction():
 def test_full_q_with_one_output_is_rejected_with_advice():
     model = LinearModel([[0.9, 0.1], [0.0, 0.5]], [[1.0, 0.0]])
     z = simulate(model, np.eye(2), [[1.0]], 500, rng=0)
-    with pytest.raises(IdentifiabilityError, match=r"rank 3 for 4 parameters.*diagonal Q"):
+    with pytest.raises(
+        IdentifiabilityError,
+        match=r"structure of 4 parameters. At most n\*p \+ p\(p\+1\)/2 = 3 .*: a diagonal Q",
+    ):
         estimate_cm(model, z, filter_gain=np.zeros((2, 1)))
-    est = estimate_cm(
-        model, z, filter_gain=np.zeros((2, 1)), structure=NoiseStructure(Q="diagonal")
-    )
+    with expect_warnings(BoundaryWarning, ShortLogWarning):  # 500 samples: Q[1,1] = 0 +- 26
+        est = estimate_cm(
+            model, z, filter_gain=np.zeros((2, 1)), structure=NoiseStructure(Q="diagonal")
+        )
     assert est.identifiability.identifiable and est.Q.shape == (2, 2)
+    assert est.on_boundary and est.boundary_directions()["Q"].shape == (2, 1)
 
 
 def test_too_few_lags_are_reported_as_fixable():
@@ -128,7 +136,8 @@ def test_too_few_lags_are_reported_as_fixable():
         model, np.diag([0.3, 0.2, 0.1]), [[1.0]], filter_gain=np.zeros((3, 1)), n_lags=2
     )
     with pytest.raises(
-        IdentifiabilityError, match=r"more lags \(n_lags=4 makes this structure identifiable\)"
+        IdentifiabilityError,
+        match=r"Fix \(each checked to be identifiable\): more lags \(n_lags=4\)",
     ):
         estimate_cm_from_autocovariance(
             model, C, filter_gain=np.zeros((3, 1)), structure=NoiseStructure(Q="diagonal")
@@ -239,7 +248,8 @@ def test_psd_solution_matches_bounded_least_squares_for_diagonal_structures(inde
     model, z = indefinite_problem
     structure = NoiseStructure(Q="diagonal", R="diagonal")
     L = np.zeros((2, 2))
-    est = estimate(model, z, filter_gain=L, structure=structure)
+    with expect_warnings(BoundaryWarning, ShortLogWarning):  # a singular truth, 300 samples
+        est = estimate(model, z, filter_gain=L, structure=structure)
     design = cm_design(model, L, est.n_lags, structure.resolve(2, 2))
     active = np.nonzero(est.constraint_active)[0]
     assert active.size > 10
@@ -253,7 +263,9 @@ def test_psd_solution_matches_bounded_least_squares_for_diagonal_structures(inde
 def test_psd_solution_is_optimal_for_full_structures(indefinite_problem):
     model, z = indefinite_problem
     L = np.zeros((2, 2))
-    est = estimate(model, z, filter_gain=L)
+    with expect_warnings(BoundaryWarning, ShortLogWarning):  # a singular truth, 300 samples
+        est = estimate(model, z, filter_gain=L)
+    assert np.array_equal(est.on_boundary, est.constraint_active)
     resolved = NoiseStructure().resolve(2, 2)
     design = cm_design(model, L, est.n_lags, resolved)
     active = np.nonzero(est.constraint_active)[0]
@@ -300,10 +312,12 @@ def test_psd_equals_unconstrained_when_feasible(seed_logs):
 
 def test_unconstrained_indefinite_warns(indefinite_problem):
     model, z = indefinite_problem
-    with pytest.warns(
-        IndefiniteEstimateWarning, match=r"indefinite in \d+ of 200 run\(s\).*constraint='psd'"
-    ):
+    with expect_warnings(IndefiniteEstimateWarning, ShortLogWarning) as caught:
         est = estimate(model, z, filter_gain=np.zeros((2, 2)), constraint="none")
+    assert any(
+        re.search(r"indefinite in \d+ of 200 run\(s\).*constraint='psd'", str(w.message))
+        for w in caught
+    )
     assert np.any(est.min_eigenvalues[:, 0] < 0)
 
 
@@ -324,7 +338,8 @@ def test_result_is_immutable_and_serialisable(two_state):
     assert data["method"] == "cm" and np.allclose(data["Q"], est.Q)
     assert data["identifiability"]["rank"] == 6
     text = est.summary()
-    assert "cm (filter gain)" in text and "Q[1,0]" in text and "rank 6/6" in text
+    assert "cm (steady-state gain of Q0, R0)" in text and "Q[1,0]" in text and "rank 6/6" in text
+    assert "refine=True re-estimates" in text  # one pass from guesses says what would help
     assert est.options["gain"] == "steady-state gain of Q0, R0"
     assert est.sample_autocovariance.shape == (est.n_lags, 2, 2)
 
@@ -357,9 +372,9 @@ def test_estimation_is_deterministic(two_state):
         (
             {"Q0": [[1.0, 0.0], [0.0, 1.0]], "R0": 1.0},
             DimensionError,
-            r"Q has shape \(2, 2\) but should be \(1, 1\)",
+            r"Q0 has shape \(2, 2\) but should be \(1, 1\)",
         ),
-        ({"Q0": -1.0, "R0": 1.0}, ValueError, "Q must be positive semidefinite"),
+        ({"Q0": -1.0, "R0": 1.0}, ValueError, "Q0 must be positive semidefinite"),
         (
             {"filter_gain": [[0.2]], "n_lags": 300},
             DataError,

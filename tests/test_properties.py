@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import numpy as np
@@ -10,10 +11,13 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from filterpy_noisecov import (
+    BoundaryWarning,
     IdentifiabilityError,
     IndefiniteEstimateWarning,
     LinearModel,
+    NoiseCovWarning,
     NoiseStructure,
+    ShortLogWarning,
     cm_parameter_covariance,
     estimate,
     estimate_cm,
@@ -85,9 +89,12 @@ def test_property_psd_solution(problem):
     assume(P.well_posed(problem))
     model = problem.model
     z = simulate(model, problem.Q, problem.R, 60, rng=3)
-    est = estimate_cm(
-        model, z, filter_gain=problem.filter_gain, structure=problem.structure, burn_in=0
-    )
+    with warnings.catch_warnings():  # 60 samples: boundary answers and huge standard errors
+        warnings.simplefilter("ignore", BoundaryWarning)
+        warnings.simplefilter("ignore", ShortLogWarning)
+        est = estimate_cm(
+            model, z, filter_gain=problem.filter_gain, structure=problem.structure, burn_in=0
+        )
     assert np.all(est.converged)
     for M in (est.Q, est.R):
         assert np.linalg.eigvalsh(M).min() >= -1e-9 * max(np.abs(M).max(), 1e-300)
@@ -121,8 +128,9 @@ def test_property_gains_agree(problem):
     z = simulate(model, problem.Q, problem.R, 20_000, rng=5)
     results = []
     for L in (problem.filter_gain, zero):
-        with warnings.catch_warnings():
+        with warnings.catch_warnings():  # the test compares within the standard errors
             warnings.simplefilter("ignore", IndefiniteEstimateWarning)
+            warnings.simplefilter("ignore", ShortLogWarning)
             est = estimate_cm(
                 model, z, filter_gain=L, structure=problem.structure, constraint="none", burn_in=50
             )
@@ -134,23 +142,40 @@ def test_property_gains_agree(problem):
 
 @given(nst.kalman_filters(max_states=2, max_outputs=2))
 def test_property_tune_is_a_fixed_point_and_round_trips(kf):
-    """Tune, then tune the tuned filter: the estimate moves by less than one standard
-    error; the written-back matrices keep the filter's shapes and dtypes."""
+    """Tune, then tune the tuned filter: it starts (R positive definite, even from a boundary
+    estimate), the estimate moves by less than one standard error, the written-back matrices
+    keep the filter's shapes and dtypes, and the tuned filter runs in filterpy. Warnings are
+    allowed but must be the documented ones (short logs and boundaries do happen here)."""
     model = LinearModel(kf.F, kf.H)
     rng = np.random.default_rng(0)
     Q = np.diag(rng.uniform(0.2, 1.0, model.n_states))
     R = np.diag(rng.uniform(0.2, 1.0, model.n_outputs))
     z = simulate(model, Q, R, 10_000, rng=2)
-    try:
-        tuned, report = tune(kf, z, q_structure="diagonal", r_structure="diagonal")
-    except ValueError:
-        assume(False)  # unidentifiable for this (F, H): covered by the rejection property
-    _, report2 = tune(tuned, z, q_structure="diagonal", r_structure="diagonal")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            tuned, report = tune(kf, z, q_structure="diagonal", r_structure="diagonal")
+        except IdentifiabilityError:
+            assume(False)  # unidentifiable for this (F, H): covered by the rejection property
+        _, report2 = tune(tuned, z, q_structure="diagonal", r_structure="diagonal")
+    undocumented = [w for w in caught if not issubclass(w.category, NoiseCovWarning)]
+    assert not undocumented, [str(w.message) for w in undocumented]
     delta = np.abs(np.asarray(report2.estimate.theta) - np.asarray(report.estimate.theta))
     assert np.all(delta <= np.maximum(report.standard_errors, 1e-12))
     for name in ("Q", "R", "K"):
         old, new = getattr(kf, name), getattr(tuned, name)
         assert new.shape == old.shape and new.dtype == np.float64 and new.ndim == 2
+    assert np.linalg.eigvalsh(tuned.R).min() > 0
+    _run_filter(tuned, z[:300])
+
+
+def _run_filter(kf, zs):
+    """A plain filterpy predict/update loop: no error, finite states and covariances."""
+    f = copy.deepcopy(kf)
+    for zk in zs:
+        f.predict()
+        f.update(zk)
+    assert np.all(np.isfinite(f.x)) and np.all(np.isfinite(f.P))
 
 
 @pytest.mark.parametrize(
@@ -214,6 +239,7 @@ def _sample_fit(transform_C=None, normalise=True, post=None):
             C = transform_C(C)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", IndefiniteEstimateWarning)
+            warnings.simplefilter("ignore", ShortLogWarning)  # short logs on purpose
             est = estimate_cm_from_autocovariance(
                 model,
                 C,

@@ -10,11 +10,12 @@ from filterpy_noisecov import (
     LinearModel,
     ModelError,
     NoiseStructure,
+    ShortLogWarning,
     estimate,
     estimate_threeom,
     simulate,
 )
-from filterpy_noisecov.estimators.threeom import FLAGS, _parametrisations, run_recursion
+from filterpy_noisecov.estimators.threeom import frozen_score
 
 from .helpers import readonly_copy
 
@@ -50,46 +51,45 @@ def test_frozen_recursion_equals_loglikelihood_sensitivities(parametrisation):
     Q, R = np.diag([0.3, 0.2]), np.array([[0.5, 0.2], [0.2, 0.7]])  # off-diagonal R
     z = simulate(model, Q, R, 60, rng=1)
     structure = NoiseStructure(Q="diagonal", R="full")
-    pq, pr = _parametrisations(model, structure, parametrisation)
-    theta = np.concatenate([pq.initial(Q), pr.initial(R)])
-    k = theta.size
     x0, P0 = np.array([0.5, -0.5]), np.eye(2)
+    loglik, score = frozen_score(
+        model, z, Q, R, x0=x0, P0=P0, structure=structure, parametrisation=parametrisation
+    )
+    assert np.isclose(loglik, _kalman_loglik(model, z, Q, R, x0, P0), rtol=1e-12)
 
-    def run(th):
-        return run_recursion(
-            model,
-            z[None],
-            np.zeros((1, 60, 0)),
-            pq,
-            pr,
-            th,
-            np.eye(k),
-            x0,
-            P0,
-            np.zeros((2, k)),
-            np.zeros((k, k)),
-            FLAGS["3-om"],
-            freeze=True,
+    # coordinates: log-variances (diagonal Q), log-Cholesky of R; or the entries themselves
+    def matrices(th):
+        if parametrisation == "linear":
+            return np.diag(th[:2]), np.array([[th[2], th[3]], [th[3], th[4]]])
+        L = np.array([[np.exp(th[2] / 2), 0.0], [th[3], np.exp(th[4] / 2)]])
+        return np.diag(np.exp(th[:2])), L @ L.T
+
+    if parametrisation == "linear":
+        theta = np.array([0.3, 0.2, 0.5, 0.2, 0.7])
+    else:
+        L = np.linalg.cholesky(R)
+        theta = np.array(
+            [np.log(0.3), np.log(0.2), 2 * np.log(L[0, 0]), L[1, 0], 2 * np.log(L[1, 1])]
         )
+    assert np.allclose(matrices(theta)[1], R) and np.allclose(matrices(theta)[0], Q)
 
-    out = run(theta)
-
-    def loglik(th):
-        Qm = pq.evaluate(th[None, : pq.n_parameters])[0][0]
-        Rm = pr.evaluate(th[None, pq.n_parameters :])[0][0]
+    def ll(th):
+        Qm, Rm = matrices(th)
         return _kalman_loglik(model, z, Qm, Rm, x0, P0)
 
-    assert np.isclose(out.loglik[0], loglik(theta), rtol=1e-12)
     h = 1e-5
-    fd = np.array([(loglik(theta + h * e) - loglik(theta - h * e)) / (2 * h) for e in np.eye(k)])
-    assert np.allclose(out.score[0], fd, rtol=1e-8, atol=1e-8 * np.abs(fd).max())
+    fd = np.array([(ll(theta + h * e) - ll(theta - h * e)) / (2 * h) for e in np.eye(5)])
+    assert np.allclose(score, fd, rtol=1e-8, atol=1e-8 * np.abs(fd).max())
 
 
 def test_plain_ekf_cannot_move_theta(seed_model):
+    """The EKF learns nothing, and says so: its posterior variance stays at the prior."""
     z = simulate(seed_model, 0.5, 1.0, 401, x0=[20.0], P0=[[0.1]], n_runs=50, rng=2)
-    est = estimate(seed_model, z, method="ekf", Q0=1.0, R0=0.5, x0=[20.0], P0=1.0)
+    with pytest.warns(ShortLogWarning, match=r"taught nothing about Q\[0,0\], R\[0,0\]"):
+        est = estimate(seed_model, z, method="ekf", Q0=1.0, R0=0.5, x0=[20.0], P0=1.0)
     assert est.method == "ekf"
-    start = estimate(seed_model, z[:, :1], method="ekf", Q0=1.0, R0=0.5, x0=[20.0], P0=1.0)
+    with pytest.warns(ShortLogWarning, match="taught nothing"):
+        start = estimate(seed_model, z[:, :2], method="ekf", Q0=1.0, R0=0.5, x0=[20.0], P0=1.0)
     assert np.array_equal(est.theta, start.theta)  # bit for bit: P_xtheta stays exactly 0
     assert np.allclose(est.Q, 1.0, rtol=4e-16, atol=0) and np.allclose(
         est.R, 0.5, rtol=4e-16, atol=0
@@ -113,7 +113,10 @@ def test_plain_ekf_cross_covariance_decays(seed_model):
     """From P_xtheta0 != 0 the EKF moves theta a little, then freezes: the last
     half of the log changes theta by less than 1e-6 of the first half's motion."""
     z = simulate(seed_model, 0.5, 1.0, 401, x0=[20.0], rng=3)
-    est = estimate_threeom(seed_model, z, **SLIDE17_START, variant="ekf", return_trajectory=True)
+    with pytest.warns(ShortLogWarning, match="too short to determine Q"):  # the EKF's own verdict
+        est = estimate_threeom(
+            seed_model, z, **SLIDE17_START, variant="ekf", return_trajectory=True
+        )
     q = est.trajectory.theta[:, 0]
     early = abs(q[200] - q[0])
     late = abs(q[-1] - q[200])
@@ -153,7 +156,11 @@ def test_seed_example_from_one_half(seed_runs):
 def test_seed_example_from_two_two(seed_runs):
     model, z = seed_runs
     est = estimate(model, z, method="threeom", Q0=2.0, R0=2.0, x0=[20.0], P0=1.0)
-    slide = estimate(model, z, method="threeom", Q0=2.0, R0=2.0, x0=[20.0], P0=1.0, variant="slide")
+    # without the quadratic term P_theta barely shrinks: the slide variant says it is unsure
+    with pytest.warns(ShortLogWarning, match="in 400 of 400 runs"):
+        slide = estimate(
+            model, z, method="threeom", Q0=2.0, R0=2.0, x0=[20.0], P0=1.0, variant="slide"
+        )
     q, r = est.Q[:, 0, 0].mean(), est.R[:, 0, 0].mean()
     assert abs(q - 0.5) < 0.1 and abs(r - 1.0) < 0.1
     # The slide-literal update learns only the steady-state gain: it stays far off.
@@ -187,9 +194,11 @@ def test_time_varying_model_is_estimated():
     )
     Q, R = np.diag([0.2, 0.4]), np.array([[0.5]])
     z = simulate(model, Q, R, n, n_runs=20, rng=5)
-    est = estimate_threeom(
-        model, z, Q0=np.eye(2), R0=[[1.0]], structure=NoiseStructure(Q="diagonal")
-    )
+    # one of the 20 runs determines Q[1,1] only to 54 % (the limit is 50 %): it says so
+    with pytest.warns(ShortLogWarning, match=r"Q\[1,1\] in 1 of 20 runs"):
+        est = estimate_threeom(
+            model, z, Q0=np.eye(2), R0=[[1.0]], structure=NoiseStructure(Q="diagonal")
+        )
     q_mean = np.diagonal(est.Q, axis1=1, axis2=2).mean(axis=0)
     q_se = np.diagonal(est.Q, axis1=1, axis2=2).std(axis=0, ddof=1) / np.sqrt(20)
     assert np.all(np.abs(q_mean - np.diag(Q)) < 5 * q_se + 0.02)
@@ -238,8 +247,13 @@ def test_trajectory_and_batching(seed_runs):
         single = estimate_threeom(model, z[r], Q0=1.0, R0=0.5, x0=[20.0], P0=1.0)
         assert np.allclose(single.theta, batch.theta[r], rtol=1e-12)
     assert batch.theta_standard_errors.shape == (3, 2)
-    text = estimate_threeom(model, z[0], Q0=1.0, R0=0.5, x0=[20.0], P0=1.0).summary()
-    assert "threeom" in text and "log Q[0,0] =" in text and "standard errors" in text
+    assert batch.standard_errors.shape == (3, 2) and batch.parameter_covariance.shape == (3, 2, 2)
+    one = estimate_threeom(model, z[0], Q0=1.0, R0=0.5, x0=[20.0], P0=1.0)
+    # delta method: log-variance parameters, so se(Q) = Q * se(log Q)
+    assert np.allclose(one.standard_errors, one.entries * one.theta_standard_errors, rtol=1e-12)
+    text = one.summary()
+    assert "threeom" in text and "estimate (standard error)" in text
+    assert f"Q[0,0] = {one.entries[0]:.6g} ({one.standard_errors[0]:.3g})" in text
 
 
 def test_inputs_are_not_modified(seed_runs):
@@ -247,7 +261,7 @@ def test_inputs_are_not_modified(seed_runs):
     z_ro = readonly_copy(z[:5])
     Q0 = readonly_copy([[1.0]])
     before = z_ro.copy()
-    estimate_threeom(model, z_ro, Q0=Q0, R0=0.5)
+    estimate_threeom(model, z_ro, Q0=Q0, R0=0.5, x0=[20.0])
     assert np.array_equal(z_ro, before)
 
 
@@ -286,21 +300,38 @@ def test_divergence_is_flagged_not_hidden(seed_model):
 
 
 def test_divergence_check_catches_indefinite_p_theta():
-    from filterpy_noisecov.estimators.threeom import _diverged, _reason
+    """A huge prior on theta in linear coordinates: the Fisher update makes P_theta
+    indefinite (or Q, R lose definiteness) before any NaN appears; that is flagged."""
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 200, n_runs=20, rng=1) * 30
+    with pytest.warns(DivergenceWarning, match="lost positive semidefiniteness"):
+        est = estimate_threeom(
+            model,
+            z,
+            Q0=0.01,
+            R0=0.01,
+            parametrisation="linear",
+            P_theta0=np.eye(2) * 1e4,
+            variant="slide",
+        )
+    assert est.diverged.any()
 
-    theta = np.zeros((2, 2))
-    Pt = np.stack([np.eye(2), np.array([[1.0, 2.0], [2.0, 1.0]])])
-    Px = np.ones((2, 1, 1))
-    QR = np.ones((2, 1, 1))
-    bad = _diverged(theta, Pt, Px, np.ones(2), QR, QR)
-    assert bad.tolist() == [False, True]
-    assert "P_theta lost positive semidefiniteness (smallest eigenvalue -1)" in _reason(
-        theta[1], Pt[1], Px[1], 1.0, QR[1], QR[1]
-    )
-    assert _diverged(
-        np.array([[np.nan, 0.0]]), Pt[:1], Px[:1], np.ones(1), QR[:1], QR[:1]
-    ).tolist() == [True]
-    assert _diverged(theta[:1], Pt[:1], Px[:1], np.ones(1), -QR[:1], QR[:1]).tolist() == [True]
+
+def test_finite_runaways_are_divergence():
+    """The Nile-like trap: a level near 1000, the default prior x0 = 0, P0 = 1. The first
+    innovation is ~800 standard deviations, the quadratic term throws R to 1e31: flagged
+    as a runaway (no noise can be 1e6 times the data's mean square), not returned."""
+    model = LinearModel([[1.0]], [[1.0]])
+    rng = np.random.default_rng(0)
+    level = 1000.0 + np.cumsum(rng.standard_normal(100) * 40.0)
+    z = (level + rng.standard_normal(100) * 120.0)[:, None]
+    with pytest.raises(DivergenceError, match=r"diverged at sample 0: a runaway: tr R\(theta\)"):
+        estimate_threeom(model, z, Q0=1.0, R0=1e4)
+    with pytest.raises(DivergenceError, match=r"standard deviations from the prior x0, P0"):
+        estimate_threeom(model, z, Q0=1.0, R0=1.0)
+    # with a prior that fits the data the same log is fine
+    est = estimate_threeom(model, z, Q0=1600.0, R0=14400.0, x0=[z[0, 0]], P0=1e4)
+    assert not est.diverged
 
 
 @pytest.mark.parametrize(

@@ -19,6 +19,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
+from .._identifiability import Vocabulary
 from .._linalg import FloatArray, project_psd
 from .._model import (
     CovarianceStructure,
@@ -27,12 +28,33 @@ from .._model import (
     StructureSpec,
     resolve_structure,
 )
-from .._result import NoiseCovEstimate
+from .._result import NoiseCovEstimate, _freeze
+from .._tuning import TuningReport, tuning_report
 from .._validation import as_covariance
+from ..estimators.cm import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
 from ..exceptions import DimensionError, ModelError
-from ._common import TuningReport, make_report, run_estimator
+from ._common import run_estimator
 
-__all__ = ["StateSpaceEstimate", "estimate_statespace", "model_from_statespace"]
+__all__ = [
+    "STATESPACE_VOCABULARY",
+    "StateSpaceEstimate",
+    "StatespaceModel",
+    "estimate_statespace",
+    "model_from_statespace",
+]
+
+#: How the fixes of an unidentifiable structure are spelled for estimate_statespace().
+STATESPACE_VOCABULARY = Vocabulary(
+    diagonal="a diagonal {symbol} ({lower}_structure='diagonal')",
+    diagonal_both="diagonal Q and R (q_structure='diagonal', r_structure='diagonal')",
+    drop_inputs="one disturbance input fewer (disturbance_inputs without {names})",
+    drop_item="the disturbance input at position {i} of those chosen",
+    fix=(
+        "{names} fixed at {values} (q_structure / r_structure=<matrix with those numbers and "
+        "NaN marking the free entries>)"
+    ),
+    known="{symbol} known (r_structure=<the known R, no NaN>)",
+)
 
 InputSpec = int | slice | Sequence[int | str] | None
 
@@ -196,6 +218,10 @@ class StateSpaceEstimate:
     _sys: Any
     _continuous: bool
 
+    def __post_init__(self) -> None:
+        for name in ("Q", "R", "filter_gain", "predictor_gain", "prior_covariance", "sampled_Q"):
+            object.__setattr__(self, name, _freeze(getattr(self, name)))
+
     @property
     def estimate(self) -> NoiseCovEstimate:
         """The underlying estimator result."""
@@ -270,10 +296,11 @@ def estimate_statespace(
     q_structure: StructureSpec = "full",
     r_structure: StructureSpec = "full",
     x0: ArrayLike | None = None,
-    max_iterations: int = 5,
-    tolerance: float = 0.25,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    tolerance: float = DEFAULT_TOLERANCE,
     n_lags: int | None = None,
     burn_in: int | None = None,
+    constraint: Literal["psd", "none"] = "psd",
 ) -> StateSpaceEstimate:
     """Estimate the disturbance covariance Q and measurement noise R of a ``StateSpace``.
 
@@ -299,7 +326,7 @@ def estimate_statespace(
     q_structure, r_structure : structure specs
     x0 : (n,) array_like, optional
         Prior state at the first sample (zeros).
-    max_iterations, tolerance, n_lags, burn_in
+    max_iterations, tolerance, n_lags, burn_in, constraint
         As in :func:`filterpy_noisecov.tune`.
 
     Returns
@@ -358,7 +385,7 @@ def estimate_statespace(
     start_x = None if x0 is None else np.asarray(x0, dtype=np.float64)
     if method == "threeom" and sm.continuous:
         raise ModelError("method='threeom' needs a discrete system; sample it first.")
-    found = run_estimator(
+    est = run_estimator(
         model,
         y,
         method,
@@ -372,18 +399,35 @@ def estimate_statespace(
         tolerance=tolerance,
         n_lags=n_lags,
         burn_in=burn_in,
-        constraint="psd",
-        advice="For a StateSpace, a diagonal q_structure or fewer disturbance inputs estimates "
-        "fewer parameters.",
+        constraint=constraint,
+        vocabulary=STATESPACE_VOCABULARY,
     )
-    est = found.estimate
-    Q_model = np.asarray(project_psd(np.asarray(est.Q)))  # in the model's noise coordinates
     if sm.continuous:
-        theta_q = np.asarray(est.theta)[: qc_structure.n_parameters]
-        Q_out = np.asarray(project_psd(qc_structure.matrix(theta_q)))
+        # Q is the intensity; the sampled filter's covariance (with any floor) is sampled_Q
+        Qc = np.asarray(
+            project_psd(qc_structure.matrix(np.asarray(est.entries)[: qc_structure.n_parameters]))
+        )
+
+        def to_caller(Q_model: FloatArray) -> FloatArray:
+            return Qc
+
     else:
-        Q_out = Q_model
-    report = make_report(model, y, found, (Qd0, R0_arr), Q_out=Q_out, inputs=u, x0=start_x)
+
+        def to_caller(Q_model: FloatArray) -> FloatArray:
+            return Q_model
+
+    report = tuning_report(
+        model,
+        y,
+        est,
+        (Qd0, R0_arr),
+        to_caller=to_caller,
+        inputs=u,
+        x0=start_x,
+        n_samples=y.shape[0],
+    )
+    Q_out = report.Q
+    Q_model = report.Q if report.model_Q is None else report.model_Q
     return StateSpaceEstimate(
         Q=Q_out,
         R=report.R,

@@ -15,21 +15,50 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._autocovariance import lagged_products
+from .._autocovariance import sample_autocovariance
+from .._identifiability import Hint, Vocabulary
 from .._linalg import FloatArray, project_psd
 from .._model import CovarianceStructure, LinearModel, NoiseStructure, StructureSpec
+from .._tuning import TuningReport, tuning_report
 from .._validation import as_float_array
 from ..estimators.cm import (
-    cm_parameter_covariance,
+    DEFAULT_MAX_ITERATIONS,
+    DEFAULT_TOLERANCE,
+    cm_design,
     default_n_lags,
     estimate_cm_from_autocovariance,
 )
 from ..exceptions import DataError, DimensionError, IdentifiabilityError, ModelError
-from ._common import Estimated, TuningReport, make_report, run_estimator
+from ._common import reworded, run_estimator
 
 QStructure = Literal["full", "diagonal", "scale", "factor"]
 
-__all__ = ["Tuned", "apply_tuning", "model_from_filter", "tune", "tune_from_innovations"]
+__all__ = [
+    "FILTER_VOCABULARY",
+    "FilterModel",
+    "Tuned",
+    "apply_tuning",
+    "model_from_filter",
+    "tune",
+    "tune_from_innovations",
+]
+
+#: How the fixes of an unidentifiable structure are spelled for tune().
+FILTER_VOCABULARY = Vocabulary(
+    more_lags="more lags (n_lags={n_lags})",
+    diagonal="a diagonal {symbol} ({lower}_structure='diagonal')",
+    diagonal_both="diagonal Q and R (q_structure='diagonal', r_structure='diagonal')",
+    drop_inputs=(
+        "no process noise on {names} (q_structure=<NaN pattern with that row and column of Q "
+        "fixed at 0>)"
+    ),
+    drop_item="state {i}",
+    fix=(
+        "{names} fixed at {values} (q_structure / r_structure=<matrix with those numbers and "
+        "NaN marking the free entries>)"
+    ),
+    known="{symbol} known (r_structure=<the known R, no NaN>)",
+)
 
 
 class Tuned(NamedTuple):
@@ -39,10 +68,24 @@ class Tuned(NamedTuple):
     estimate: TuningReport
 
 
-class _FilterModel(NamedTuple):
+class FilterModel(NamedTuple):
+    """What :func:`model_from_filter` reads from a filter.
+
+    Attributes
+    ----------
+    model : LinearModel
+        ``F, H, B`` of the filter, with ``G`` the noise input of ``q_structure``.
+    structure : NoiseStructure
+        The Q structure in ``G``'s coordinates (R: full; :func:`tune` sets it).
+    noise_input : (n, g) ndarray
+        ``G``: the filter's ``Q`` is ``G Qw G^T``.
+    q_scale_basis : bool
+        True for ``q_structure="scale"`` (one factor on ``kf.Q``).
+    """
+
     model: LinearModel
     structure: NoiseStructure
-    noise_input: FloatArray  # G: filter Q = G Qw G^T
+    noise_input: FloatArray
     q_scale_basis: bool
 
 
@@ -66,13 +109,33 @@ def _matrix_attr(kf: Any, name: str, shape: tuple[int, int]) -> FloatArray:
     return arr
 
 
-def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full") -> _FilterModel:
+def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full") -> FilterModel:
     """The :class:`LinearModel` and noise structure a filterpy filter describes.
 
-    ``q_structure``: ``"full"`` or ``"diagonal"`` (Q in state coordinates),
-    ``"scale"`` (Q = c * kf.Q, one parameter: the ``var`` of
-    ``Q_discrete_white_noise``), ``"factor"`` (Q = G Qw G^T on the range of
-    ``kf.Q`` with a full ``Qw``), or any :class:`NoiseStructure` spec for Q.
+    Parameters
+    ----------
+    kf : filterpy.kalman.KalmanFilter
+        Or any object with its attributes.
+    q_structure : {"full", "diagonal", "scale", "factor"} or structure spec
+        ``"full"`` or ``"diagonal"`` (Q in state coordinates), ``"scale"``
+        (Q = c * kf.Q, one parameter: the ``var`` of ``Q_discrete_white_noise``),
+        ``"factor"`` (Q = G Qw G^T on the range of ``kf.Q`` with a full ``Qw``),
+        or any :class:`NoiseStructure` spec for Q (e.g. a NaN pattern).
+
+    Returns
+    -------
+    FilterModel
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy.kalman import KalmanFilter
+    >>> from filterpy.common import Q_discrete_white_noise
+    >>> from filterpy_noisecov.adapters.filterpy import model_from_filter
+    >>> kf = KalmanFilter(dim_x=2, dim_z=1)
+    >>> kf.Q = Q_discrete_white_noise(2, dt=1.0, var=1.0)
+    >>> model_from_filter(kf, "scale").noise_input.shape  # kf.Q has rank 1
+    (2, 1)
     """
     alpha = float(getattr(kf, "alpha", 1.0))
     if alpha != 1.0:
@@ -95,7 +158,8 @@ def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full")
     B_arr = None if B is None else np.asarray(B, dtype=np.float64)
     if B_arr is not None and (B_arr.ndim != 2 or B_arr.shape[0] != dim_x):
         raise DimensionError(f"kf.B has shape {B_arr.shape} but should be ({dim_x}, dim_u).")
-    if q_structure in ("scale", "factor"):
+    named = q_structure if isinstance(q_structure, str) else None
+    if named in ("scale", "factor"):
         w, v = np.linalg.eigh(0.5 * (Q + Q.T))
         keep = w > 1e-12 * max(float(w.max()), 0.0)
         if not np.any(keep):
@@ -105,14 +169,12 @@ def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full")
         G = v[:, keep] * np.sqrt(w[keep])
         r = G.shape[1]
         q_spec: StructureSpec = (
-            CovarianceStructure.from_basis(np.eye(r)[None], "Q")
-            if q_structure == "scale"
-            else "full"
+            CovarianceStructure.from_basis(np.eye(r)[None], "Q") if named == "scale" else "full"
         )
         model = LinearModel(F, H, G=G, B=B_arr)
-        return _FilterModel(model, NoiseStructure(Q=q_spec), G, q_structure == "scale")
+        return FilterModel(model, NoiseStructure(Q=q_spec), G, named == "scale")
     model = LinearModel(F, H, B=B_arr)
-    return _FilterModel(model, NoiseStructure(Q=q_structure), np.eye(dim_x), False)
+    return FilterModel(model, NoiseStructure(Q=q_structure), np.eye(dim_x), False)
 
 
 def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
@@ -154,14 +216,73 @@ def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
     return arr
 
 
-def _to_filter_q(fm: _FilterModel, Qw: FloatArray) -> FloatArray:
+def _to_filter_q(fm: FilterModel, Qw: FloatArray) -> FloatArray:
     return np.asarray(project_psd(fm.noise_input @ Qw @ fm.noise_input.T))
 
 
-FILTER_ADVICE = (
-    "For a filter, q_structure='diagonal', 'scale' (Q = c * kf.Q, e.g. the var of "
-    "Q_discrete_white_noise) or 'factor' (Q on the range of kf.Q) estimates fewer parameters."
-)
+def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
+    """Prior ``x[0|-1]``, ``P[0|-1]`` of the log's first measurement.
+
+    A filterpy ``Saver`` is filled by running the filter, which leaves ``kf.x``
+    at the *last* state; the start of the log is the Saver's first prior.
+    """
+    dim_x = int(kf.dim_x)
+    if not _is_saver(zs):
+        return (
+            np.asarray(kf.x, dtype=np.float64).reshape(-1),
+            np.asarray(kf.P, dtype=np.float64),
+        )
+    x_prior = getattr(zs, "x_prior", None)
+    if not x_prior:
+        raise DataError(
+            "zs is a Saver without the filter's priors (x_prior): a Saver filled by running the "
+            "filter leaves kf.x at the final state, so the start of the log is unknown; save "
+            "with Saver(kf) around the filter that produced the log, or pass the measurements "
+            "(np.array(saver.z)) with a filter whose x and P are the prior of the first one."
+        )
+    x0 = as_float_array(x_prior[0], "zs.x_prior[0]").reshape(-1)
+    if x0.shape != (dim_x,):
+        raise DimensionError(f"zs.x_prior[0] has {x0.size} entries but the filter has {dim_x}.")
+    P_prior = getattr(zs, "P_prior", None)
+    P0 = as_float_array(P_prior[0], "zs.P_prior[0]") if P_prior else np.asarray(kf.P, float)
+    return x0, P0
+
+
+def _is_saver(zs: Any) -> bool:
+    return hasattr(zs, "z") and not isinstance(zs, np.ndarray)
+
+
+def _filter_candidates(
+    kf: Any, exc: IdentifiabilityError, current: Any, r_structure: StructureSpec
+) -> tuple[Hint, ...]:
+    """tune()'s own Q structures ('scale', 'factor', 'diagonal') that pass the rank test."""
+    context = exc.context
+    if not context:
+        return ()
+    labels = {
+        "diagonal": "q_structure='diagonal'",
+        "scale": "q_structure='scale' (Q = c * kf.Q: one parameter, the var of "
+        "Q_discrete_white_noise)",
+        "factor": "q_structure='factor' (Q on the range of kf.Q)",
+    }
+    found = []
+    already = {h.symbol for h in exc.hints if h.kind == "diagonal"}
+    for name, text in labels.items():
+        if (isinstance(current, str) and current == name) or (
+            name == "diagonal" and "Q" in already
+        ):
+            continue
+        try:
+            fm = model_from_filter(kf, name)
+            structure = NoiseStructure(Q=fm.structure.Q, R=r_structure).resolve(
+                fm.model.n_noise, fm.model.n_outputs
+            )
+        except (ModelError, DimensionError):
+            continue
+        design = cm_design(fm.model, context["filter_gain"], context["n_lags"], structure)
+        if design.identifiability.identifiable:
+            found.append(Hint("custom", text=text))
+    return tuple(found)
 
 
 def tune(
@@ -172,8 +293,8 @@ def tune(
     method: Literal["cm", "threeom"] = "cm",
     q_structure: QStructure | StructureSpec = "full",
     r_structure: StructureSpec = "full",
-    max_iterations: int = 5,
-    tolerance: float = 0.25,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    tolerance: float = DEFAULT_TOLERANCE,
     n_lags: int | None = None,
     burn_in: int | None = None,
     constraint: Literal["psd", "none"] = "psd",
@@ -182,12 +303,15 @@ def tune(
 
     The filter's own F, H, B describe the model and its current Q, R give
     the starting gain. With ``method="cm"`` the estimate is refined: after
-    each pass the steady-state gain of the (PSD-projected) estimate is used
-    for the next, until no parameter changes by more than ``tolerance``
-    times its standard error (a far-off starting filter makes the first pass
-    unbiased but noisy). The copy gets the new ``Q`` and ``R`` (2-D float,
-    symmetric, PSD) and the steady-state filter gain in ``K``; ``x``, ``P``
-    and ``M`` are left as they were.
+    each pass the steady-state gain of the estimate is used for the next,
+    until no parameter changes by more than ``tolerance`` times its standard
+    error (a far-off starting filter makes the first pass unbiased but noisy).
+    The copy gets the new ``Q`` and ``R`` (2-D float, symmetric, PSD, ``R``
+    positive definite) and the steady-state filter gain in ``K``; ``x``, ``P``
+    and ``M`` are left as they were. An estimate on the PSD boundary (a zero
+    eigenvalue) is written back floored so that the filter stays usable (see
+    ``report.adjustments``); a tuned filter whose innovations fail the
+    whiteness or NIS test warns.
 
     Parameters
     ----------
@@ -195,7 +319,8 @@ def tune(
         Or any object with its attributes; never modified.
     zs : (N, dim_z) array, list of (dim_z, 1) columns, or filterpy Saver
         Measurements, one per ``predict``/``update`` cycle, starting at the
-        filter's current prior ``kf.x``.
+        filter's current prior ``kf.x`` (for a Saver: at its first saved prior
+        ``x_prior[0]``, ``P_prior[0]``).
     us : (N, dim_u) array_like or list, optional
         Control inputs (``predict(u)``), required when ``kf.B`` is set.
     method : {"cm", "threeom"}
@@ -238,6 +363,7 @@ def tune(
     fm = model_from_filter(kf, q_structure)
     model = fm.model
     z = as_measurement_log(zs, model.n_outputs)
+    x0, P0 = _start_of_log(kf, zs)
     u = None
     if us is not None or model.n_inputs:
         if us is None:
@@ -250,41 +376,47 @@ def tune(
         u = as_measurement_log(us, model.n_inputs, "us")
         if u.shape[0] != z.shape[0]:
             raise DimensionError(f"us has {u.shape[0]} steps but zs has {z.shape[0]}.")
-    x0 = np.asarray(kf.x, dtype=np.float64).reshape(-1)
     Q_old = np.asarray(kf.Q, dtype=np.float64)
     R_old = np.asarray(kf.R, dtype=np.float64)
     structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
+    named = q_structure if isinstance(q_structure, str) else None
     Qw_old = (
         np.eye(fm.noise_input.shape[1])
-        if fm.noise_input.shape[1] != model.n_states or q_structure in ("scale", "factor")
+        if fm.noise_input.shape[1] != model.n_states or named in ("scale", "factor")
         else Q_old
     )
-    found = run_estimator(
+    try:
+        estimate = run_estimator(
+            model,
+            z,
+            method,
+            Qw_old,
+            R_old,
+            inputs=u,
+            x0=x0,
+            P0=P0,
+            structure=structure,
+            max_iterations=max_iterations,
+            tolerance=tolerance,
+            n_lags=n_lags,
+            burn_in=burn_in,
+            constraint=constraint,
+            vocabulary=FILTER_VOCABULARY,
+        )
+    except IdentifiabilityError as exc:
+        extra = _filter_candidates(kf, exc, q_structure, r_structure)
+        raise reworded(exc, FILTER_VOCABULARY, extra) from exc
+    entries = np.asarray(estimate.entries)
+    report = tuning_report(
         model,
         z,
-        method,
-        Qw_old,
-        R_old,
-        inputs=u,
-        x0=x0,
-        P0=np.asarray(kf.P, dtype=np.float64),
-        structure=structure,
-        max_iterations=max_iterations,
-        tolerance=tolerance,
-        n_lags=n_lags,
-        burn_in=burn_in,
-        constraint=constraint,
-        advice=FILTER_ADVICE,
-    )
-    report = make_report(
-        model,
-        z,
-        found,
+        estimate,
         (Qw_old, R_old),
-        Q_out=_to_filter_q(fm, np.asarray(found.estimate.Q)),
+        to_caller=lambda Qw: _to_filter_q(fm, Qw),
         inputs=u,
         x0=x0,
-        q_scale=float(np.asarray(found.estimate.theta)[0]) if fm.q_scale_basis else None,
+        n_samples=z.shape[0],
+        q_scale=float(entries[0]) if fm.q_scale_basis else None,
     )
     tuned = copy.deepcopy(kf)
     apply_tuning(tuned, report)
@@ -368,41 +500,34 @@ def tune_from_innovations(
     """
     fm = model_from_filter(kf, q_structure)
     model = fm.model
-    source = (
-        innovations.y
-        if hasattr(innovations, "y") and not isinstance(innovations, np.ndarray)
-        else innovations
-    )
+    source = innovations.y if _is_saver(innovations) and hasattr(innovations, "y") else innovations
     e = as_measurement_log(source, model.n_outputs, "innovations")
-    L = np.asarray(kf.K if filter_gain is None else filter_gain, dtype=np.float64)
+    L = as_float_array(kf.K if filter_gain is None else filter_gain, "filter_gain")
     lags = default_n_lags(model) if n_lags is None else n_lags
-    kept = e[burn_in:]
-    if kept.shape[0] < 2 * lags:
-        raise DataError(f"{kept.shape[0]} innovations are too few for n_lags = {lags}.")
-    C = lagged_products(kept, lags)
+    C = sample_autocovariance(e, lags, burn_in=burn_in)  # validates n_lags and burn_in
+    n_used = e.shape[0] - int(burn_in)
+    if n_used < 2 * C.shape[0]:
+        raise DataError(
+            f"{n_used} innovations are too few for n_lags = {C.shape[0]}: at least "
+            f"{2 * C.shape[0]} are needed after the burn-in."
+        )
     structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
     try:
         est = estimate_cm_from_autocovariance(
-            model,
-            C,
-            filter_gain=L,
-            structure=structure,
-            constraint=constraint,
-            n_used=kept.shape[0],
+            model, C, filter_gain=L, structure=structure, constraint=constraint, n_used=n_used
         )
     except IdentifiabilityError as exc:
-        raise IdentifiabilityError(f"{exc} {FILTER_ADVICE}") from exc
-    se = np.sqrt(np.maximum(np.diag(cm_parameter_covariance(model, est)), 0.0))
-    report = make_report(
+        raise reworded(exc, FILTER_VOCABULARY) from exc
+    report = tuning_report(
         model,
-        e,
-        Estimated(est, 1, True, se),
+        None,  # the measurements are not at hand, only the innovations
+        est,
         (np.asarray(est.Q), np.asarray(est.R)),
-        Q_out=_to_filter_q(fm, np.asarray(est.Q)),
+        to_caller=lambda Qw: _to_filter_q(fm, Qw),
         inputs=None,
         x0=None,
-        q_scale=float(np.asarray(est.theta)[0]) if fm.q_scale_basis else None,
-        diagnostics=False,  # the measurements are not at hand, only the innovations
+        n_samples=e.shape[0],
+        q_scale=float(np.asarray(est.entries)[0]) if fm.q_scale_basis else None,
     )
     tuned = copy.deepcopy(kf)
     apply_tuning(tuned, report)

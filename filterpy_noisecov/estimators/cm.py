@@ -14,8 +14,8 @@ data using semidefinite programming and optimal weighting", Automatica 45
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -23,19 +23,34 @@ import scipy.linalg
 from numpy.typing import ArrayLike
 
 from .._autocovariance import AutocovarianceMap, check_lags
-from .._innovations import (
-    as_initial_state,
-    as_inputs,
-    check_filter_gain,
-    closed_loop_matrix,
-    steady_state_gain,
-    streamed_autocovariance,
+from .._gain import burn_in_for, check_filter_gain, closed_loop_matrix, usable_filter
+from .._identifiability import (
+    Candidate,
+    Vocabulary,
+    candidate_fixes,
+    counting_bound,
+    describe_unidentifiable,
+    rank_test,
+    verified,
 )
+from .._innovations import as_initial_state, as_inputs, streamed_autocovariance
 from .._linalg import FloatArray, min_eigenvalues, project_psd
 from .._model import LinearModel, NoiseStructure, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
 from .._result import CMEstimate, IdentifiabilityReport
-from .._validation import as_float_array, as_time_series, check_count
+from .._uncertainty import (
+    BARTLETT_DECAY,
+    BARTLETT_MAX_TAIL,
+    BARTLETT_MAX_WORK,
+    bartlett_parameter_covariance,
+    bartlett_work,
+    boundary_mask,
+    relative_standard_errors,
+    warn_boundary,
+    warn_short_log,
+)
+from .._validation import as_covariance, as_float_array, as_time_series, check_count
+from .._warnings import collected, reissue, warn
 from ..exceptions import (
     ConvergenceWarning,
     DataError,
@@ -43,14 +58,17 @@ from ..exceptions import (
     IdentifiabilityError,
     IndefiniteEstimateWarning,
     ModelError,
+    NoiseCovError,
 )
 
+#: Most estimation passes of a refined CM.
+DEFAULT_MAX_ITERATIONS = 5
+#: Refinement stops when no parameter moved by more than this many standard errors.
+DEFAULT_TOLERANCE = 0.25
+#: Share of the previous pass's covariances mixed into the next pass's gain (see _refined).
+GAIN_MEMORY = 0.01
 #: Singular values below this fraction of the largest (column-scaled design) count as zero.
 DEFAULT_RANK_RTOL = 1e-9
-#: Default burn-in: drop innovations until ``||Fbar^b||_2`` has decayed to this ...
-BURN_IN_DECAY = 1e-2
-#: ... but never more than this fraction of the log.
-BURN_IN_MAX_FRACTION = 0.1
 
 Constraint = Literal["psd", "none"]
 
@@ -94,24 +112,6 @@ def default_n_lags(model: LinearModel) -> int:
     model.require_time_invariant("default_n_lags")
     nu = observability_index(model)
     return max(2, (model.n_states if nu is None else nu) + 1)
-
-
-def burn_in_for(
-    closed_loop: FloatArray,
-    n_samples: int,
-    *,
-    decay: float = BURN_IN_DECAY,
-    cap: int | None = None,
-) -> int:
-    """Smallest ``b`` with ``||closed_loop^b||_2 <= decay``, capped at 10 % of ``n_samples``
-    (or at ``cap``)."""
-    limit = int(BURN_IN_MAX_FRACTION * n_samples) if cap is None else cap
-    power = np.eye(closed_loop.shape[0])
-    for b in range(limit + 1):
-        if np.linalg.norm(power, 2) <= decay:
-            return b
-        power = power @ closed_loop
-    return limit
 
 
 def default_burn_in(model: LinearModel, filter_gain: ArrayLike, n_samples: int) -> int:
@@ -158,36 +158,17 @@ class CMDesign:
     filter_gain: FloatArray
     n_lags: int
     identifiability: IdentifiabilityReport
+    model: LinearModel
 
 
 def identifiability_report(
-    matrix: FloatArray, names: tuple[str, ...], rtol: float = DEFAULT_RANK_RTOL
+    matrix: FloatArray,
+    names: tuple[str, ...],
+    rtol: float = DEFAULT_RANK_RTOL,
+    column_bounds: FloatArray | None = None,
 ) -> IdentifiabilityReport:
-    """Rank test of a design matrix on its column-scaled form."""
-    k = matrix.shape[1]
-    norms = np.linalg.norm(matrix, axis=0)
-    scale = np.where(norms > 0, norms, 1.0)
-    scaled = np.where(norms > 0, matrix / scale, 0.0)
-    # Thin SVD unless there are fewer equations than parameters (then vt must be k x k).
-    _, sing, vt = np.linalg.svd(scaled, full_matrices=matrix.shape[0] < k)
-    sing_full = np.zeros(k)
-    sing_full[: sing.size] = sing
-    top = sing_full.max() if k else 0.0
-    rank = int(np.count_nonzero(sing_full > rtol * top)) if top > 0 else 0
-    cond = float(top / sing_full[-1]) if k and rank == k else float("inf")
-    null = vt[rank:].T / scale[:, None]
-    if null.size:
-        null = null / np.linalg.norm(null, axis=0)
-    return IdentifiabilityReport(
-        identifiable=rank == k,
-        rank=rank,
-        n_parameters=k,
-        condition_number=cond if k else 1.0,
-        singular_values=sing_full,
-        parameter_names=names,
-        null_space=null,
-        rtol=rtol,
-    )
+    """Rank test of a design matrix (see :func:`filterpy_noisecov._identifiability.rank_test`)."""
+    return rank_test(matrix, names, rtol, column_bounds)
 
 
 def cm_design(
@@ -200,44 +181,60 @@ def cm_design(
 ) -> CMDesign:
     """Build the design matrix by Stein solves (one Schur form) and test its rank."""
     mapping = AutocovarianceMap(model, filter_gain, n_lags)
-    C_Q, C_R = mapping(
+    C_Q, C_R, bounds = mapping.contributions(
         np.concatenate([structure.Q.basis, structure.Q.offset[None]]),
         np.concatenate([structure.R.basis, structure.R.offset[None]]),
     )
     matrix = np.concatenate([C_Q[:-1], C_R[:-1]]).reshape(structure.n_parameters, -1).T
     offset = C_Q[-1] + C_R[-1]
-    report = identifiability_report(matrix, structure.names, rank_rtol)
-    return CMDesign(matrix, offset, structure, filter_gain, n_lags, report)
+    k_q = structure.Q.n_parameters
+    column_bounds = np.concatenate([bounds[:k_q], bounds[k_q + 1 : -1]])
+    report = identifiability_report(matrix, structure.names, rank_rtol, column_bounds)
+    return CMDesign(matrix, offset, structure, filter_gain, n_lags, report, model)
 
 
-def _raise_unidentifiable(design: CMDesign, model: LinearModel, rank_rtol: float) -> None:
-    report = design.identifiability
-    k, n, p = report.n_parameters, model.n_states, model.n_outputs
-    directions = "; ".join(report.describe_null_space())
-    hints = [
-        "a diagonal Q (NoiseStructure(Q='diagonal'))",
-        "a noise input matrix G with fewer columns",
-        "fixing known entries (a matrix with NaN marking the free ones)",
-    ]
-    full_lags = n + 1
-    if design.n_lags < full_lags:
-        more = cm_design(
-            model, design.filter_gain, full_lags, design.structure, rank_rtol=rank_rtol
-        )
-        if more.identifiability.identifiable:
-            hints.insert(0, f"more lags (n_lags={full_lags} makes this structure identifiable)")
-    bound = n * p + p * (p + 1) // 2
-    counting = (
-        f" At most n*p + p(p+1)/2 = {bound} parameters are identifiable from z alone; "
-        f"this structure has {k}."
-        if k > bound
-        else ""
+#: How the fixes of an unidentifiable structure are spelled for Python callers.
+API_VOCABULARY = Vocabulary()
+
+
+def unidentifiable_error(
+    model: LinearModel,
+    filter_gain: FloatArray,
+    n_lags: int,
+    structure: ResolvedStructure,
+    report: IdentifiabilityReport | None,
+    rank_rtol: float,
+    vocabulary: Vocabulary = API_VOCABULARY,
+) -> IdentifiabilityError:
+    """The error for an unidentifiable structure, with fixes that were checked to work.
+
+    ``report`` is None when the counting bound already rules the structure out
+    (its design is then never built). Identifiability does not depend on the
+    (stabilising) gain, so every candidate is checked with the same one.
+    """
+    full_lags = model.n_states + 1
+    candidates = candidate_fixes(
+        model, structure, report, n_lags, more_lags=full_lags if n_lags < full_lags else None
     )
-    raise IdentifiabilityError(
-        f"Q and R are not identifiable with this structure: the design matrix has rank "
-        f"{report.rank} for {k} parameters: the autocovariances do not change along "
-        f"{directions}.{counting} Fix: estimate fewer parameters with " + ", or ".join(hints) + "."
+    bound = counting_bound(model.n_states, model.n_outputs)
+
+    def works(candidate: Candidate) -> bool:
+        _, cand_model, cand_structure, lags = candidate
+        design = cm_design(cand_model, filter_gain, lags, cand_structure, rank_rtol=rank_rtol)
+        return design.identifiability.identifiable
+
+    hints = tuple(verified(candidates, works, bound))
+    message = describe_unidentifiable(
+        report, structure.n_parameters, hints, vocabulary, bound=bound
     )
+    context = {
+        "model": model,
+        "filter_gain": filter_gain,
+        "n_lags": n_lags,
+        "structure": structure,
+        "rank_rtol": rank_rtol,
+    }
+    return IdentifiabilityError(message, report=report, hints=hints, context=context)
 
 
 def resolve_gain(
@@ -245,8 +242,15 @@ def resolve_gain(
     filter_gain: ArrayLike | None,
     Q0: ArrayLike | None,
     R0: ArrayLike | None,
-) -> tuple[FloatArray, str]:
-    """The innovation filter's gain and how it was chosen."""
+    n_samples: int = 0,
+) -> tuple[FloatArray, str, tuple[str, ...]]:
+    """The innovation filter's gain, how it was chosen, and notes on what was adjusted.
+
+    From guesses ``Q0``, ``R0`` the gain is their usable steady-state filter
+    (:func:`filterpy_noisecov._gain.usable_filter`: ``R0`` floored, ``Q0`` lifted
+    where it would leave a mode uncorrected), so singular guesses still start
+    a stabilising filter.
+    """
     if filter_gain is not None:
         if Q0 is not None or R0 is not None:
             raise ModelError(
@@ -254,15 +258,18 @@ def resolve_gain(
                 "guesses only serve to compute a steady-state gain."
             )
         L = check_filter_gain(model, filter_gain)
-        return L, "K = 0 predictor" if not np.any(L) else "given filter gain"
+        return L, "K = 0 predictor" if not np.any(L) else "given filter gain", ()
     if Q0 is None or R0 is None:
         raise ModelError(
             "the correlation method needs an innovation filter: pass filter_gain (filter form, "
             "e.g. np.zeros((n_states, n_outputs)) for the K = 0 predictor) or both Q0 and R0 "
             "(their steady-state Kalman gain is used)."
         )
-    gain = steady_state_gain(model, Q0, R0)
-    return check_filter_gain(model, gain.filter_gain), "steady-state gain of Q0, R0"
+    Q0_arr = as_covariance(Q0, "Q0", model.n_noise)
+    R0_arr = as_covariance(R0, "R0", model.n_outputs)
+    usable = usable_filter(model, Q0_arr, R0_arr, n_samples=max(n_samples, 1))
+    notes = tuple(f"starting gain: {line}" for line in usable.describe() if "exceeds" not in line)
+    return check_filter_gain(model, usable.gain.filter_gain), "steady-state gain of Q0, R0", notes
 
 
 def _check_rank_rtol(rank_rtol: float) -> float:
@@ -292,6 +299,9 @@ def estimate_cm(
     structure: NoiseStructure | None = None,
     constraint: Constraint = "psd",
     rank_rtol: float = DEFAULT_RANK_RTOL,
+    refine: bool = False,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    tolerance: float = DEFAULT_TOLERANCE,
 ) -> CMEstimate:
     """Estimate Q and R by autocovariance least squares (the correlation method).
 
@@ -334,16 +344,30 @@ def estimate_cm(
         unconstrained solution is always in the result.
     rank_rtol : float, default 1e-9
         Relative singular-value threshold of the identifiability test.
+    refine : bool, default False
+        Re-estimate with the steady-state gain of each estimate until no
+        parameter moves by more than ``tolerance`` standard errors (the gain
+        matters for the variance: far-off guesses give an unbiased but noisy
+        first pass). Recommended for one log from rough guesses; it is what
+        :func:`filterpy_noisecov.tune` and ``noisecov estimate`` do. Runs per
+        log, so a batch of logs needs ``refine=False`` (one vectorised pass).
+    max_iterations : int, default 5
+        Most estimation passes when refining.
+    tolerance : float, default 0.25
+        Refinement stops when every parameter moved less than this many
+        standard errors between two passes.
 
     Returns
     -------
     CMEstimate
+        With ``passes`` (estimation passes made) and ``refinement_converged``.
 
     Raises
     ------
     IdentifiabilityError
         The structure has more free parameters than the data can determine;
-        the message names the invisible parameter combinations.
+        the message names the invisible parameter combinations and the
+        structures that would work.
     UnstableFilterError
         ``F - K_p H`` is not stable (or K = 0 with an unstable ``F``).
     DataError, DimensionError, CovarianceError, ModelError
@@ -362,36 +386,149 @@ def estimate_cm(
     model.require_discrete("the correlation method")
     model.require_time_invariant("the correlation method")
     z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
-    L, gain_source = resolve_gain(model, filter_gain, Q0, R0)
+    n_samples = z.shape[-2]
+    start_gain, gain_source, notes = resolve_gain(model, filter_gain, Q0, R0, n_samples)
     u = as_inputs(model, inputs, z)
     start = as_initial_state(model, x0, z.shape[:-2])
     lags = default_n_lags(model) if n_lags is None else check_lags(n_lags)
-    n_samples = z.shape[-2]
-    if burn_in is None:
-        burn = burn_in_for(closed_loop_matrix(model, L), n_samples)
-    else:
-        burn = check_count(burn_in, "burn_in", minimum=0)
-    n_used = n_samples - burn
-    if n_used < 2 * lags:
-        raise DataError(
-            f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so {n_used} "
-            f"innovations remain but n_lags = {lags} needs at least {2 * lags}; use a longer "
-            "log or fewer lags."
+    fixed_burn = None if burn_in is None else check_count(burn_in, "burn_in", minimum=0)
+    _check_constraint(constraint)
+    refining = _check_refine(refine, z.ndim == 3)
+    max_iterations = check_count(max_iterations, "max_iterations")
+    tolerance = _check_tolerance(tolerance)
+
+    def one_pass(L: FloatArray, source: str) -> CMEstimate:
+        closed = closed_loop_matrix(model, L)
+        burn = burn_in_for(closed, n_samples) if fixed_burn is None else fixed_burn
+        n_used = n_samples - burn
+        if n_used < 2 * lags:
+            raise DataError(
+                f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so {n_used} "
+                f"innovations remain but n_lags = {lags} needs at least {2 * lags}; use a longer "
+                "log or fewer lags."
+            )
+        design = _design_or_raise(model, L, lags, structure, rank_rtol)
+        C_hat = streamed_autocovariance(model, z, L, u, start, lags, burn)
+        options = {
+            "gain": source,
+            "n_lags": lags,
+            "burn_in": burn,
+            "constraint": constraint,
+            "rank_rtol": float(rank_rtol),
+            "structure_Q": design.structure.Q.kind,
+            "structure_R": design.structure.R.kind,
+            "x0_given": x0 is not None,
+            "inputs_given": inputs is not None,
+            "refine": refining,
+            "max_iterations": max_iterations,
+            "tolerance": tolerance,
+        }
+        return solve_cm(design, C_hat, constraint, options, n_samples=n_samples, burn_in=burn)
+
+    if not refining:
+        est = one_pass(start_gain, gain_source)
+        if filter_gain is None and z.ndim == 2:
+            notes += (
+                "one pass with the gain of Q0, R0; refine=True re-estimates with the gain of "
+                "the estimate (lower variance when the guesses are far off)",
+            )
+        return replace(est, notes=est.notes + notes)
+    return _refined(model, one_pass, start_gain, gain_source, notes, max_iterations, tolerance)
+
+
+def _refined(
+    model: LinearModel,
+    one_pass: Callable[[FloatArray, str], CMEstimate],
+    start_gain: FloatArray,
+    gain_source: str,
+    notes: tuple[str, ...],
+    max_iterations: int,
+    tolerance: float,
+) -> CMEstimate:
+    """Re-estimate with the gain of each estimate until it stops moving (see estimate_cm).
+
+    The gain of the next pass is the usable filter (R floored, stability
+    margin, see :mod:`filterpy_noisecov._gain`) of ``Q_hat + 0.01 Q_prev`` and
+    ``R_hat + 0.01 R_prev`` (``Q_prev``, ``R_prev``: the covariances behind the
+    current gain). A noisy first pass from a far-off filter often projects to a
+    singular ``Q_hat``; the 1 % memory and the margin keep every gain stabilising
+    and cost nothing at the fixed point. Only the last pass's warnings are issued.
+    """
+    gain, source = start_gain, gain_source
+    history: list[FloatArray] = []
+    previous: CMEstimate | None = None
+    Q_prev = R_prev = None
+    moved = np.inf
+    for passes in range(1, max_iterations + 1):
+        with collected() as caught:
+            est = one_pass(gain, source)
+        history.append(np.asarray(est.theta))
+        if previous is not None:
+            se = np.maximum(est.standard_errors, 1e-300)
+            moved = float(np.max(np.abs(history[-1] - history[-2]) / se))
+            if moved <= tolerance:
+                break
+        previous = est
+        if passes == max_iterations:
+            break
+        Q_next = np.asarray(est.Q) if Q_prev is None else est.Q + GAIN_MEMORY * Q_prev
+        R_next = np.asarray(est.R) if R_prev is None else est.R + GAIN_MEMORY * R_prev
+        try:
+            usable = usable_filter(
+                model, Q_next, R_next, n_samples=est.n_samples, q_scale=_q_scale(est)
+            )
+        except NoiseCovError:
+            break  # keep the last estimate; the loop did not converge
+        Q_prev, R_prev = usable.Q, usable.R
+        gain, source = usable.gain.filter_gain, "steady-state gain of the previous estimate"
+    reissue(caught)
+    converged = moved <= tolerance or max_iterations == 1
+    if not converged:
+        warn(
+            f"the refinement did not converge in {len(history)} pass(es): the last pass moved "
+            f"a parameter by {moved:.3g} standard errors (tolerance {tolerance:g}); the estimate "
+            "may depend on the starting gain: pass max_iterations=... or better Q0, R0.",
+            ConvergenceWarning,
         )
-    design = _design_or_raise(model, L, lags, structure, rank_rtol)
-    C_hat = streamed_autocovariance(model, z, L, u, start, lags, burn)
-    options = {
-        "gain": gain_source,
-        "n_lags": lags,
-        "burn_in": burn,
-        "constraint": _check_constraint(constraint),
-        "rank_rtol": float(rank_rtol),
-        "structure_Q": design.structure.Q.kind,
-        "structure_R": design.structure.R.kind,
-        "x0_given": x0 is not None,
-        "inputs_given": inputs is not None,
-    }
-    return solve_cm(design, C_hat, constraint, options, n_samples=n_samples, burn_in=burn)
+    return replace(
+        est,
+        variant=f"{gain_source}, refined",
+        notes=est.notes + notes,
+        passes=len(history),
+        refinement_converged=converged,
+        pass_history=tuple(history),
+    )
+
+
+def _q_scale(est: CMEstimate) -> float:
+    """Largest standard error of the Q parameters (where a lift search starts)."""
+    k_q = est.structure.Q.n_parameters
+    se = np.asarray(est.standard_errors)[:k_q]
+    return float(np.nanmax(se, initial=0.0)) if se.size else 0.0
+
+
+def _check_refine(refine: object, batched: bool) -> bool:
+    if not isinstance(refine, (bool, np.bool_)):
+        raise ModelError(f"refine must be True or False, got {refine!r}.")
+    if refine and batched:
+        raise ModelError(
+            "refine=True runs per log but measurements hold a batch of logs; loop over the runs "
+            "(one estimate each), or use refine=False for one vectorised pass."
+        )
+    return bool(refine)
+
+
+def _check_tolerance(tolerance: object) -> float:
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.floating)):
+        raise ModelError(
+            f"tolerance must be a positive number of standard errors, got {tolerance!r}."
+        )
+    value = float(tolerance)
+    if not (np.isfinite(value) and value > 0):
+        raise ModelError(
+            f"tolerance must be a positive number of standard errors, got {tolerance!r}."
+        )
+    return value
 
 
 def estimate_cm_from_autocovariance(
@@ -472,9 +609,15 @@ def _design_or_raise(
     if resolved.n_parameters == 0:
         raise ModelError("the structure has no free parameters: every entry of Q and R is fixed.")
     rtol = _check_rank_rtol(rank_rtol)
+    bound = counting_bound(model.n_states, model.n_outputs)
+    if resolved.n_parameters > bound:
+        # No design can have full rank: say so before building it (it may be huge).
+        raise unidentifiable_error(model, filter_gain, n_lags, resolved, None, rtol)
     design = cm_design(model, filter_gain, n_lags, resolved, rank_rtol=rtol)
     if not design.identifiability.identifiable:
-        _raise_unidentifiable(design, model, rtol)
+        raise unidentifiable_error(
+            model, filter_gain, n_lags, resolved, design.identifiability, rtol
+        )
     return design
 
 
@@ -525,24 +668,31 @@ def solve_cm(
         theta[indefinite] = _snap_to_cone(sol.theta, structure)
         converged[indefinite] = sol.converged
         if not np.all(sol.converged):
-            warnings.warn(
+            warn(
                 f"the PSD-constrained least squares did not converge in "
                 f"{int(np.count_nonzero(~sol.converged))} of {n_runs} run(s) after "
                 f"{sol.iterations} iterations; see result.converged.",
                 ConvergenceWarning,
-                stacklevel=3,
             )
     elif constraint == "none" and np.any(indefinite):
-        warnings.warn(
+        warn(
             f"the unconstrained estimate is indefinite in {int(np.count_nonzero(indefinite))} of "
             f"{n_runs} run(s) (smallest eigenvalues Q {mins[:, 0].min():.3g}, R "
             f"{mins[:, 1].min():.3g}); use constraint='psd' for covariances a filter can use.",
             IndefiniteEstimateWarning,
-            stacklevel=3,
         )
     Q, R = structure.split(theta)
     fitted = (theta @ A.T).reshape(C.shape) + design.offset
     active = indefinite if constraint == "psd" else np.zeros(n_runs, dtype=bool)
+    n_used = n_samples - burn_in
+    covariance, notes = _parameter_covariance(design, theta, n_used)
+    se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
+    zero_counts = _boundary_counts(structure, Q, R, se) * active[:, None]
+    on_boundary = np.any(zero_counts > 0, axis=1)
+    warn_boundary(on_boundary, zero_counts, _se_text(structure, se, on_boundary))
+    boundary_params = _boundary_parameters(structure, theta, on_boundary)
+    relative = relative_standard_errors(structure, theta, se)
+    warn_short_log(structure.names, relative, boundary_params, n_used)
 
     def pick(array: np.ndarray[Any, np.dtype[Any]]) -> np.ndarray[Any, np.dtype[Any]]:
         return array[0] if single else array
@@ -551,17 +701,22 @@ def solve_cm(
         Q=pick(Q),
         R=pick(R),
         method="cm",
-        variant="K = 0 predictor" if not np.any(design.filter_gain) else "filter gain",
+        variant=str(options.get("gain", "given filter gain")),
         options=options,
         parameter_names=structure.names,
         theta=pick(theta),
+        n_samples=n_samples,
+        entry_names=structure.names,
+        entries=pick(theta),
+        parameter_covariance=pick(covariance),
+        on_boundary=pick(on_boundary),
+        notes=notes,
         Q_unconstrained=pick(Q_u),
         R_unconstrained=pick(R_u),
         min_eigenvalues=pick(mins),
         constraint_active=pick(active),
         converged=pick(converged),
-        n_samples=n_samples,
-        n_used=n_samples - burn_in,
+        n_used=n_used,
         burn_in=burn_in,
         n_lags=design.n_lags,
         filter_gain=design.filter_gain,
@@ -570,6 +725,64 @@ def solve_cm(
         identifiability=design.identifiability,
         structure=design.structure,
     )
+
+
+def _parameter_covariance(
+    design: CMDesign, theta: FloatArray, n_used: int
+) -> tuple[FloatArray, tuple[str, ...]]:
+    """Bartlett covariance of every run's parameters, or NaN with a note saying why not."""
+    k = theta.shape[1]
+    nan = np.full((theta.shape[0], k, k), np.nan)
+    if n_used <= 0:
+        return nan, ("standard errors need the number of innovations (pass n_used).",)
+    closed = closed_loop_matrix(design.model, design.filter_gain)
+    tail = burn_in_for(closed, 0, decay=BARTLETT_DECAY, cap=BARTLETT_MAX_TAIL)
+    work = bartlett_work(design.n_lags, design.model.n_outputs, tail)
+    if work > BARTLETT_MAX_WORK:
+        return nan, (
+            f"standard errors were not computed ({work:.2g} operations per run for "
+            f"{design.model.n_outputs} outputs); call cm_parameter_covariance(model, estimate).",
+        )
+    cov = bartlett_parameter_covariance(
+        design.model,
+        design.filter_gain,
+        design.n_lags,
+        design.matrix,
+        design.structure,
+        theta,
+        n_used,
+        tail,
+    )
+    return cov, ()
+
+
+def _boundary_counts(
+    structure: ResolvedStructure, Q: FloatArray, R: FloatArray, se: FloatArray
+) -> FloatArray:
+    """Number of zero eigenvalues of Q and of R per run, ``(n_runs, 2)``."""
+    k_q = structure.Q.n_parameters
+    counts = []
+    for matrix, part in ((Q, se[:, :k_q]), (R, se[:, k_q:])):
+        scale = np.nanmax(part, axis=1, initial=0.0) if part.size else np.zeros(len(matrix))
+        counts.append(boundary_mask(matrix, np.nan_to_num(scale)).sum(axis=-1))
+    return np.stack(counts, axis=-1)
+
+
+def _boundary_parameters(
+    structure: ResolvedStructure, theta: FloatArray, on_boundary: FloatArray
+) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """Parameters of boundary runs that sit at zero (no relative standard error)."""
+    at_zero = np.abs(theta) <= 1e-8 * np.maximum(np.abs(theta).max(axis=1, keepdims=True), 1e-300)
+    return np.asarray(at_zero & on_boundary[:, None])
+
+
+def _se_text(structure: ResolvedStructure, se: FloatArray, on_boundary: FloatArray) -> str:
+    """' (standard errors: Q[0,0] 0.1, ...)' of the first boundary run, for the warning."""
+    if not np.any(on_boundary):
+        return ""
+    run = int(np.argmax(on_boundary))
+    listed = ", ".join(f"{n} {v:.3g}" for n, v in zip(structure.names, se[run], strict=True))
+    return f" (standard errors{' of the first such run' if len(se) > 1 else ''}: {listed})"
 
 
 def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatArray:
@@ -611,29 +824,17 @@ def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatAr
             "cm_parameter_covariance takes a single-log estimate; loop over the runs of a batch."
         )
     design = cm_design(model, estimate.filter_gain, estimate.n_lags, estimate.structure)
-    lags = estimate.n_lags
-    tail = burn_in_for(closed_loop_matrix(model, estimate.filter_gain), 0, decay=1e-6, cap=2000)
-    reach = tail + lags
-    mapping = AutocovarianceMap(model, estimate.filter_gain, reach + 1)
-    Q = project_psd(np.asarray(estimate.Q))
-    R = project_psd(np.asarray(estimate.R))
-    C_Q, C_R = mapping(Q[None], R[None])
-    C = C_Q[0] + C_R[0]  # lags 0 .. reach
-    ext = np.concatenate([np.swapaxes(C[:0:-1], 1, 2), C])  # lags -reach .. reach
-
-    def at(offset: int) -> FloatArray:
-        start = reach + offset - tail
-        return ext[start : start + 2 * tail + 1]
-
-    p = model.n_outputs
-    cov_b = np.empty((lags, p * p, lags, p * p))
-    for i in range(lags):
-        for j in range(lags):
-            block = np.einsum("mac,mbd->abcd", at(i - j), at(0)) + np.einsum(
-                "mad,mbc->abcd", at(i), at(-j)
-            )
-            cov_b[i, :, j, :] = block.reshape(p * p, p * p)
-    cov_b = cov_b.reshape(lags * p * p, lags * p * p) / max(estimate.n_used, 1)
-    pinv = np.linalg.pinv(design.matrix)
-    cov = pinv @ cov_b @ pinv.T
-    return np.asarray(0.5 * (cov + cov.T))
+    closed = closed_loop_matrix(model, estimate.filter_gain)
+    tail = burn_in_for(closed, 0, decay=BARTLETT_DECAY, cap=BARTLETT_MAX_TAIL)
+    theta = np.asarray(estimate.theta)[None]
+    cov = bartlett_parameter_covariance(
+        model,
+        estimate.filter_gain,
+        estimate.n_lags,
+        design.matrix,
+        estimate.structure,
+        theta,
+        max(estimate.n_used, 1),
+        tail,
+    )
+    return np.asarray(cov[0])

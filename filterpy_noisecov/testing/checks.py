@@ -25,7 +25,7 @@ import numpy as np
 
 from .._model import LinearModel
 from .._simulate import simulate
-from ..exceptions import NoiseCovError
+from ..exceptions import NoiseCovError, NoiseCovWarning
 
 __all__ = ["CHECKS", "check_estimator"]
 
@@ -134,6 +134,10 @@ def check_estimator(estimator: Estimator, *, name: str = "estimator") -> None:
     """
     for check in CHECKS:
         try:
-            check(estimator)
+            with warnings.catch_warnings():
+                # the checks are about shapes, purity and errors; an estimator's documented
+                # warnings on these small problems (short log, boundary) are not failures
+                warnings.simplefilter("ignore", NoiseCovWarning)
+                check(estimator)
         except AssertionError as exc:
             raise AssertionError(f"{name} fails {check.__name__}: {exc}") from exc

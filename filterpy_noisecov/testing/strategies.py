@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from hypothesis import strategies as st
 
-from .._innovations import steady_state_gain
+from .._gain import steady_state_gain
 from .._linalg import FloatArray
 from .._model import LinearModel, NoiseStructure
 

@@ -1,0 +1,426 @@
+"""Steady-state Kalman gains, and the rule that makes an estimate a usable filter.
+
+Gain forms (see the Theory docs): the *filter* gain ``L`` (filterpy's ``K``)
+updates ``x[k|k] = x[k|k-1] + L e[k]``; the *predictor* gain ``K_p = F L`` (what
+``control.dlqe`` returns) propagates ``x[k+1|k] = F x[k|k-1] + K_p e[k]``.
+
+An estimate may sit on the PSD boundary (``R = 0``, or ``Q`` singular along
+some direction): the data allow it, but a filter built from it may not be
+usable (``R`` must be invertible; a direction with no process noise makes the
+filter stop correcting it, so its error dynamics become marginally stable).
+:func:`usable_filter` applies two documented rules before anything is written
+back to a filter:
+
+* **R floor**: eigenvalues of ``R`` are raised to at least
+  :data:`R_FLOOR` times the largest eigenvalue of the innovation covariance
+  ``S = H P H^T + R``;
+* **stability margin**: the closed loop ``F - K_p H`` must forget its start
+  within a tenth of the log: its time constant ``-1 / log(rho)`` may be at most
+  ``n_samples /`` :data:`MIN_TIME_CONSTANTS` samples (a filter with a longer
+  memory cannot be checked against the log it was tuned on). When it is not,
+  ``Q`` is raised along its zero-eigenvalue directions by the smallest amount
+  that meets the margin.
+
+Both adjustments are reported, never hidden.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike
+
+from ._linalg import FloatArray, project_psd, spectral_radius
+from ._model import LinearModel
+from ._validation import as_covariance, as_matrix
+from .exceptions import ModelError, NoiseCovError, UnstableFilterError
+
+__all__ = [
+    "BURN_IN_DECAY",
+    "BURN_IN_MAX_FRACTION",
+    "MIN_TIME_CONSTANTS",
+    "R_FLOOR",
+    "SteadyStateGain",
+    "UsableFilter",
+    "burn_in_for",
+    "check_filter_gain",
+    "closed_loop_matrix",
+    "steady_state_gain",
+    "usable_filter",
+]
+
+#: Eigenvalues of a written-back R are at least this fraction of the innovation covariance's.
+R_FLOOR = 1e-6
+#: A usable filter's closed loop has a time constant of at most n_samples / MIN_TIME_CONSTANTS.
+MIN_TIME_CONSTANTS = 10.0
+#: Eigenvalues of Q below this fraction of its scale are the directions a lift may raise.
+Q_NULL_RTOL = 1e-8
+#: Default burn-in: drop innovations until ``||Fbar^b||_2`` has decayed to this ...
+BURN_IN_DECAY = 1e-2
+#: ... but never more than this fraction of the log.
+BURN_IN_MAX_FRACTION = 0.1
+
+
+class SteadyStateGain(NamedTuple):
+    """Steady-state Kalman filter for given noise covariances.
+
+    Attributes
+    ----------
+    filter_gain : (n, p) array
+        ``L = P H^T S^-1`` (filterpy's ``K``).
+    predictor_gain : (n, p) array
+        ``K_p = F L`` (``control.dlqe``'s gain).
+    prior_covariance : (n, n) array
+        ``P = Cov(x[k] - x[k|k-1])``, the stabilising DARE solution.
+    posterior_covariance : (n, n) array
+        ``Cov(x[k] - x[k|k]) = (I - L H) P``.
+    innovation_covariance : (p, p) array
+        ``S = H P H^T + R``.
+    """
+
+    filter_gain: FloatArray
+    predictor_gain: FloatArray
+    prior_covariance: FloatArray
+    posterior_covariance: FloatArray
+    innovation_covariance: FloatArray
+
+
+def steady_state_gain(model: LinearModel, Q: ArrayLike, R: ArrayLike) -> SteadyStateGain:
+    """Steady-state Kalman gain of ``model`` for noise covariances ``(Q, R)``.
+
+    Solves the filter DARE ``P = F P F^T - F P H^T (H P H^T + R)^-1 H P F^T + G Q G^T``.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Discrete-time model.
+    Q : (g, g) array_like
+        Process-noise covariance (PSD) in the coordinates of ``model.G``.
+    R : (p, p) array_like
+        Measurement-noise covariance (positive definite).
+
+    Returns
+    -------
+    SteadyStateGain
+
+    Raises
+    ------
+    CovarianceError
+        ``Q`` not symmetric PSD or ``R`` not symmetric positive definite.
+    ModelError
+        No stabilising solution exists (e.g. an unstable mode that is not
+        detectable through ``H`` or not excited by ``G Q G^T``, such as a
+        random walk with ``Q = 0``).
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, steady_state_gain
+    >>> gain = steady_state_gain(LinearModel([[0.9]], [[1.0]]), 0.5, 1.0)
+    >>> P = float(gain.prior_covariance[0, 0])
+    >>> bool(abs(P - (0.81 * P - 0.81 * P**2 / (P + 1) + 0.5)) < 1e-12)  # the scalar DARE
+    True
+    >>> round(float(gain.filter_gain[0, 0]), 4), round(float(gain.predictor_gain[0, 0]), 4)
+    (0.4678, 0.421)
+    """
+    model.require_discrete("a steady-state Kalman gain")
+    model.require_time_invariant("a steady-state Kalman gain")
+    Q_arr = as_covariance(Q, "Q", model.n_noise)
+    R_arr = as_covariance(R, "R", model.n_outputs, positive_definite=True)
+    return _dare_gain(model, Q_arr, R_arr)
+
+
+def _dare_gain(model: LinearModel, Q: FloatArray, R: FloatArray) -> SteadyStateGain:
+    """:func:`steady_state_gain` on validated covariances."""
+    F, H, G = model.F, model.H, model.G
+    advice = (
+        "check that every unstable mode of F is observable through H and excited by G Q G^T "
+        "(a mode with no process noise is never corrected)"
+    )
+    try:
+        with np.errstate(all="ignore"):
+            P = scipy.linalg.solve_discrete_are(F.T, H.T, G @ Q @ G.T, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ModelError(
+            f"no stabilising steady-state Kalman gain exists for these Q and R ({exc}); {advice}."
+        ) from exc
+    P = 0.5 * (P + P.T)
+    S = H @ P @ H.T + R
+    S = 0.5 * (S + S.T)
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(S))):
+        raise ModelError(
+            f"no stabilising steady-state Kalman gain exists for these Q and R; {advice}."
+        )
+    L = np.linalg.solve(S, H @ P).T
+    rho = spectral_radius(F - F @ L @ H)
+    if rho >= 1.0:
+        raise ModelError(
+            f"no stabilising steady-state Kalman gain exists for these Q and R: the DARE solution "
+            f"gives rho(F - K_p H) = {rho:.6g} >= 1; {advice}."
+        )
+    posterior = (np.eye(model.n_states) - L @ H) @ P
+    return SteadyStateGain(L, F @ L, P, 0.5 * (posterior + posterior.T), S)
+
+
+def closed_loop_matrix(model: LinearModel, filter_gain: FloatArray) -> FloatArray:
+    """Prediction-error dynamics ``Fbar = F - K_p H = F (I - L H)``."""
+    return np.asarray(model.F @ (np.eye(model.n_states) - filter_gain @ model.H))
+
+
+def check_filter_gain(model: LinearModel, filter_gain: ArrayLike) -> FloatArray:
+    """Validate a filter-form gain's shape and the stability of ``F - K_p H``."""
+    model.require_time_invariant("a fixed-gain innovation filter")
+    L = as_matrix(filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True)
+    rho = spectral_radius(closed_loop_matrix(model, L))
+    if rho >= 1.0:
+        if not np.any(L):
+            raise UnstableFilterError(
+                f"the K = 0 predictor needs a stable F, but rho(F) = {rho:.6g} >= 1; "
+                "pass a stabilising filter_gain, or Q0 and R0 so the steady-state gain is used."
+            )
+        raise UnstableFilterError(
+            f"the innovation filter is unstable: rho(F - K_p H) = {rho:.6g} >= 1 with "
+            "K_p = F @ filter_gain; pass a stabilising filter-form gain (e.g. from "
+            "steady_state_gain(model, Q0, R0).filter_gain)."
+        )
+    return L
+
+
+def burn_in_for(
+    closed_loop: FloatArray,
+    n_samples: int,
+    *,
+    decay: float = BURN_IN_DECAY,
+    cap: int | None = None,
+) -> int:
+    """Steps ``b`` until ``||closed_loop^b||_2 <= decay``, capped at 10 % of ``n_samples``
+    (or at ``cap``).
+
+    Found by doubling then bisection on powers built by repeated squaring, so
+    the cost is ``O(n^3 log b)`` whatever the cap (a step-by-step search cost
+    ``O(n^3 b)``). It is the smallest such ``b`` whenever the norm of the powers
+    decreases, as it does for the filters here; otherwise a ``b`` at which the
+    norm has crossed ``decay``.
+    """
+    limit = int(BURN_IN_MAX_FRACTION * n_samples) if cap is None else int(cap)
+    n = closed_loop.shape[0]
+    if n == 0 or limit <= 0 or decay >= 1.0:
+        return 0
+
+    def small(power: FloatArray) -> bool:
+        return bool(np.linalg.norm(power, 2) <= decay)
+
+    squares = [np.asarray(closed_loop, dtype=np.float64)]  # A^(2^j)
+    while not small(squares[-1]) and 2 ** (len(squares) - 1) < limit:
+        with np.errstate(all="ignore"):
+            squares.append(squares[-1] @ squares[-1])
+        if not np.all(np.isfinite(squares[-1])):
+            return limit
+    high = 2 ** (len(squares) - 1)
+    if not small(squares[-1]):
+        return limit
+    # bisection on [high / 2, high]: A^b from the binary digits of b
+    low, low_power = (high // 2, squares[-2]) if len(squares) > 1 else (0, np.eye(n))
+    for j in range(len(squares) - 2, -1, -1):
+        middle = low + 2**j
+        if middle >= high:
+            continue
+        power = low_power @ squares[j]
+        if small(power):
+            high = middle
+        else:
+            low, low_power = middle, power
+    return int(min(high, limit))
+
+
+class UsableFilter(NamedTuple):
+    """A steady-state filter built from an estimate under the rules of this module.
+
+    Attributes
+    ----------
+    Q, R : ndarray
+        The covariances to write back (PSD ``Q``, positive definite ``R``).
+    gain : SteadyStateGain
+        Their steady-state filter.
+    r_floor : float
+        The floor applied to the eigenvalues of ``R`` (raised where smaller).
+    r_raised : bool
+        True when the floor changed ``R``.
+    q_lift : float
+        Amount added to ``Q`` along ``q_lift_directions`` (0: none).
+    q_lift_directions : (g, d) ndarray
+        Orthonormal directions along which ``Q`` was raised.
+    time_constant : float
+        ``-1 / log(rho(F - K_p H))`` in samples.
+    max_time_constant : float
+        The margin: ``n_samples / MIN_TIME_CONSTANTS``.
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    gain: SteadyStateGain
+    r_floor: float
+    r_raised: bool
+    q_lift: float
+    q_lift_directions: FloatArray
+    time_constant: float
+    max_time_constant: float
+
+    @property
+    def margin_met(self) -> bool:
+        """True when the closed loop forgets its start within the margin."""
+        return self.time_constant <= self.max_time_constant
+
+    def describe(self) -> list[str]:
+        """What was changed to make the filter usable (empty when nothing was)."""
+        lines = []
+        if self.r_raised:
+            lines.append(
+                f"R's eigenvalues were raised to at least {self.r_floor:.3g} (R_FLOOR = "
+                f"{R_FLOOR:g} of the innovation covariance) so that R is positive definite"
+            )
+        if self.q_lift > 0:
+            dirs = "; ".join(np.array2string(v, precision=3) for v in self.q_lift_directions.T)
+            lines.append(
+                f"Q was raised by {self.q_lift:.3g} along {dirs} (a zero-eigenvalue direction) "
+                f"so that the filter forgets its start within {self.max_time_constant:.0f} "
+                f"samples (time constant now {self.time_constant:.1f})"
+            )
+        if not self.margin_met:
+            lines.append(
+                f"the filter's time constant ({self.time_constant:.3g} samples) exceeds a tenth "
+                f"of the log ({self.max_time_constant:.0f} samples): the log cannot validate it"
+            )
+        return lines
+
+
+def _time_constant(model: LinearModel, gain: SteadyStateGain) -> float:
+    rho = spectral_radius(model.F - gain.predictor_gain @ model.H)
+    if rho <= 0.0:
+        return 0.0
+    return float(np.inf) if rho >= 1.0 else float(-1.0 / np.log(rho))
+
+
+def _floored_r(model: LinearModel, Q: FloatArray, R: FloatArray) -> tuple[FloatArray, float]:
+    """``R`` with eigenvalues raised to ``R_FLOOR`` times those of the innovation covariance."""
+    w, v = np.linalg.eigh(R)
+    top = max(
+        float(w.max(initial=0.0)),
+        float(np.abs(model.H @ model.G @ Q @ model.G.T @ model.H.T).max(initial=0.0)),
+    )
+    tiny = max(1e-12 * top, np.finfo(float).tiny)
+    try:
+        S = _dare_gain(model, Q, (v * np.maximum(w, tiny)) @ v.T).innovation_covariance
+        scale = float(np.linalg.eigvalsh(S)[-1])
+    except NoiseCovError:
+        scale = top
+    floor = R_FLOOR * scale if scale > 0 else tiny
+    return np.asarray((v * np.maximum(w, floor)) @ v.T), floor
+
+
+def usable_filter(
+    model: LinearModel,
+    Q: ArrayLike,
+    R: ArrayLike,
+    *,
+    n_samples: int,
+    q_scale: float | None = None,
+) -> UsableFilter:
+    """The steady-state filter of an estimate, floored and lifted by the module's rules.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Time-invariant discrete model.
+    Q, R : array_like
+        Estimated covariances (PSD-projected here).
+    n_samples : int
+        Length of the log the estimate came from (sets the stability margin).
+    q_scale : float, optional
+        Size of a plausible change of ``Q`` (e.g. its largest standard error);
+        where the search for a lift starts. Defaults to ``Q``'s largest eigenvalue.
+
+    Returns
+    -------
+    UsableFilter
+
+    Raises
+    ------
+    ModelError
+        No stabilising filter exists even after lifting ``Q`` (e.g. an
+        unstable mode that ``H`` cannot see).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import LinearModel
+    >>> from filterpy_noisecov._gain import usable_filter
+    >>> tracker = LinearModel([[1.0, 0.1], [0.0, 1.0]], [[1.0, 0.0]])
+    >>> usable = usable_filter(tracker, np.diag([0.04, 0.0]), [[0.0]], n_samples=2000)
+    >>> bool(usable.R[0, 0] > 0), bool(usable.q_lift > 0), usable.margin_met
+    (True, True, True)
+    """
+    Q_psd = project_psd(np.asarray(Q, dtype=np.float64))
+    R_psd = project_psd(np.asarray(R, dtype=np.float64))
+    R_use, floor = _floored_r(model, Q_psd, R_psd)
+    r_raised = bool(np.any(np.abs(R_use - R_psd) > 1e-15 * max(float(np.abs(R_use).max()), 1e-300)))
+    limit = n_samples / MIN_TIME_CONSTANTS
+    w, v = np.linalg.eigh(Q_psd)
+    scale_q = max(float(w.max(initial=0.0)), q_scale or 0.0)
+    null = v[:, w <= Q_NULL_RTOL * scale_q] if w.size else v[:, :0]
+    directions = null if null.shape[1] else np.zeros((model.n_noise, 0))
+    gain: SteadyStateGain | None = None
+    try:
+        gain = _dare_gain(model, Q_psd, R_use)
+        tau = _time_constant(model, gain)
+    except ModelError:
+        if not directions.shape[1]:
+            raise
+        tau = float(np.inf)  # no stabilising gain yet: lifting Q may give one
+    if gain is not None and (tau <= limit or not directions.shape[1]):
+        return UsableFilter(Q_psd, R_use, gain, floor, r_raised, 0.0, directions[:, :0], tau, limit)
+    lift, gain, tau = _smallest_lift(model, Q_psd, R_use, directions, limit, scale_q)
+    Q_out = Q_psd + lift * directions @ directions.T
+    return UsableFilter(Q_out, R_use, gain, floor, r_raised, lift, directions, tau, limit)
+
+
+def _smallest_lift(
+    model: LinearModel,
+    Q: FloatArray,
+    R: FloatArray,
+    directions: FloatArray,
+    limit: float,
+    scale: float,
+) -> tuple[float, SteadyStateGain, float]:
+    """Smallest ``d`` (to 5 %) with ``Q + d V V^T`` meeting the time-constant limit."""
+    projector = directions @ directions.T
+    start = 1e-6 * (scale if scale > 0 else float(np.abs(R).max()) or 1.0)
+
+    def attempt(lift: float) -> tuple[SteadyStateGain, float] | None:
+        try:
+            gain = _dare_gain(model, Q + lift * projector, R)
+        except ModelError:
+            return None
+        return gain, _time_constant(model, gain)
+
+    low, high, best = 0.0, start, attempt(start)
+    for _ in range(40):  # grow by 10 until the margin is met
+        if best is not None and best[1] <= limit:
+            break
+        low, high = high, high * 10.0
+        best = attempt(high)
+    if best is None or best[1] > limit:
+        raise ModelError(
+            "no usable filter exists for this estimate: even with Q raised along its zero "
+            "directions the filter does not forget its start within a tenth of the log; "
+            "check that every unstable mode of F is observable through H."
+        )
+    while high > 1.05 * max(low, 1e-300) and low > 0:  # bisect in log scale
+        middle = np.sqrt(low * high)
+        trial = attempt(middle)
+        if trial is not None and trial[1] <= limit:
+            high, best = middle, trial
+        else:
+            low = middle
+    return high, best[0], best[1]

@@ -1,0 +1,353 @@
+"""Identifiability of a correlation-method design: the rank test, the invisible
+directions, and fixes that are checked before they are suggested.
+
+The rank test has two parts, because each alone can be fooled:
+
+* a parameter whose design column is negligible against the size the column
+  would have if nothing cancelled (see
+  :meth:`~filterpy_noisecov._autocovariance.AutocovarianceMap.contributions`)
+  has no effect on the measurements, whatever its units: column scaling alone
+  would blow such a round-off column up to unit norm and call it identifiable;
+* the remaining columns are scaled to unit norm (so the test does not depend
+  on the units of the parameters) and their singular values decide the rank.
+
+The directions the data cannot see are returned as an orthonormal basis of the
+null space, and every suggested fix is a structure that passed the same test.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._linalg import FloatArray
+from ._model import CovarianceStructure, LinearModel, ResolvedStructure
+from ._result import IdentifiabilityReport
+
+__all__ = [
+    "MAX_DIRECTIONS_SHOWN",
+    "Hint",
+    "Vocabulary",
+    "candidate_fixes",
+    "counting_bound",
+    "describe_unidentifiable",
+    "rank_test",
+]
+
+#: At most this many invisible directions are written out in an error message.
+MAX_DIRECTIONS_SHOWN = 4
+#: At most this many verified fixes are suggested.
+MAX_HINTS = 4
+#: Candidate structures with more parameters than this are not built to be checked.
+MAX_CANDIDATE_PARAMETERS = 400
+
+
+def counting_bound(n_states: int, n_outputs: int) -> int:
+    """``n p + p (p + 1) / 2``: the most parameters the measurements can determine."""
+    return n_states * n_outputs + n_outputs * (n_outputs + 1) // 2
+
+
+def rank_test(
+    matrix: FloatArray,
+    names: tuple[str, ...],
+    rtol: float,
+    column_bounds: FloatArray | None = None,
+) -> IdentifiabilityReport:
+    """Rank of a design matrix, invariant to the scaling of each parameter.
+
+    Parameters
+    ----------
+    matrix : (n_rows, k) array
+        Design matrix ``A`` (autocovariances = ``A theta + offset``).
+    names : tuple of str
+        Parameter names, one per column.
+    rtol : float
+        Relative threshold: singular values of the column-scaled design below
+        ``rtol`` times the largest count as zero, and so does a column whose
+        norm is below ``rtol`` times its bound.
+    column_bounds : (k,) array, optional
+        The norm each column would have without cancellation (``None``: only
+        exactly zero columns count as negligible).
+    """
+    k = matrix.shape[1]
+    norms = np.linalg.norm(matrix, axis=0)
+    bounds = norms if column_bounds is None else np.maximum(column_bounds, norms)
+    negligible = norms <= rtol * bounds
+    negligible |= norms == 0.0
+    kept = np.nonzero(~negligible)[0]
+    scaled = matrix[:, kept] / norms[kept]
+    if kept.size:
+        # Thin SVD unless there are fewer rows than columns (then vt must be square).
+        _, sing, vt = np.linalg.svd(scaled, full_matrices=scaled.shape[0] < kept.size)
+    else:
+        sing, vt = np.zeros(0), np.zeros((0, 0))
+    sing_kept = np.zeros(kept.size)
+    sing_kept[: sing.size] = sing
+    top = float(sing_kept.max()) if kept.size else 0.0
+    rank = int(np.count_nonzero(sing_kept > rtol * top)) if top > 0 else 0
+    singular_values = np.zeros(k)
+    singular_values[kept] = np.sort(sing_kept)[::-1]
+    singular_values = np.sort(singular_values)[::-1]
+    null = np.zeros((k, k - rank))
+    null[kept, : kept.size - rank] = vt[rank:].T / norms[kept, None]
+    null[np.nonzero(negligible)[0], kept.size - rank :] = np.eye(int(negligible.sum()))
+    if null.size:
+        null = _orthonormal(null)
+    full = rank == k
+    cond = float(top / sing_kept[-1]) if full and k else float("inf")
+    return IdentifiabilityReport(
+        identifiable=full,
+        rank=rank,
+        n_parameters=k,
+        condition_number=cond if k else 1.0,
+        singular_values=singular_values,
+        parameter_names=names,
+        null_space=null,
+        rtol=rtol,
+        negligible=tuple(names[i] for i in np.nonzero(negligible)[0]),
+    )
+
+
+def _orthonormal(directions: FloatArray) -> FloatArray:
+    """Orthonormal basis of the span of the columns (distinct directions only)."""
+    u, s, _ = np.linalg.svd(directions, full_matrices=False)
+    keep = s > 1e-12 * max(float(s.max()), 1e-300)
+    return np.asarray(u[:, keep])
+
+
+@dataclass(frozen=True)
+class Hint:
+    """A change of structure that was checked to make the problem identifiable.
+
+    Attributes
+    ----------
+    kind : str
+        ``"more_lags"``, ``"diagonal"``, ``"drop_inputs"``, ``"fix"``, ``"known"``
+        (a whole matrix known) or ``"custom"`` (an adapter's own wording in ``text``).
+    symbol : str
+        ``"Q"``, ``"R"`` or ``"QR"`` (both diagonal); empty for lags.
+    names : tuple of str
+        The parameters to fix, or the noise inputs to drop (as ``"0"``, ``"1"``...).
+    n_lags : int or None
+        For ``"more_lags"``: the number of lags that works.
+    text : str
+        For ``"custom"``: the whole suggestion.
+    """
+
+    kind: str
+    symbol: str = ""
+    names: tuple[str, ...] = ()
+    n_lags: int | None = None
+    text: str = ""
+
+
+@dataclass(frozen=True)
+class Vocabulary:
+    """How each kind of fix is spelled for one interface (Python API, filterpy, CLI...)."""
+
+    more_lags: str = "more lags (n_lags={n_lags})"
+    diagonal: str = "a diagonal {symbol} (NoiseStructure({symbol}='diagonal'))"
+    diagonal_both: str = "diagonal Q and R (NoiseStructure(Q='diagonal', R='diagonal'))"
+    drop_inputs: str = (
+        "a noise input matrix G with one column fewer ({names}; Q then covers the other "
+        "noise inputs)"
+    )
+    fix: str = (
+        "{names} fixed at {values} (NoiseStructure({symbol}=<matrix with those numbers and "
+        "NaN marking the free entries>))"
+    )
+    known: str = "{symbol} known (NoiseStructure({symbol}=<the known matrix>))"
+    drop_item: str = "without column {i}"
+
+    def render(self, hint: Hint) -> str:
+        """The text of one hint."""
+        names = ", ".join(hint.names)
+        values = "a known value" if len(hint.names) == 1 else "known values"
+        if hint.kind == "custom":
+            return hint.text
+        if hint.kind == "more_lags":
+            return self.more_lags.format(n_lags=hint.n_lags)
+        if hint.kind == "diagonal":
+            if hint.symbol == "QR":
+                return self.diagonal_both
+            return self.diagonal.format(symbol=hint.symbol, lower=hint.symbol.lower())
+        if hint.kind == "drop_inputs":
+            dropped = " or ".join(self.drop_item.format(i=i) for i in hint.names)
+            return self.drop_inputs.format(names=dropped)
+        if hint.kind == "known":
+            return self.known.format(symbol=hint.symbol)
+        symbol = hint.symbol if len(hint.symbol) == 1 else "Q=..., R"
+        return self.fix.format(names=names, values=values, symbol=symbol)
+
+
+#: A candidate fix: the hint, the model and structure it implies, and the lags to use.
+Candidate = tuple[Hint, LinearModel, ResolvedStructure, int]
+
+
+def _without(structure: CovarianceStructure, drop: Sequence[int]) -> CovarianceStructure:
+    """The same parametrisation with some parameters fixed (their basis removed)."""
+    keep = [i for i in range(structure.n_parameters) if i not in set(drop)]
+    kind = "known entries" if structure.kind in ("full", "diagonal") else structure.kind
+    return CovarianceStructure(
+        np.asarray(structure.basis[keep]),
+        structure.offset,
+        tuple(structure.names[i] for i in keep),
+        kind,
+    )
+
+
+def _restricted_to_inputs(structure: CovarianceStructure, keep: list[int]) -> CovarianceStructure:
+    """A full or diagonal structure of Q on a subset of the noise inputs."""
+    if structure.kind == "full":
+        return CovarianceStructure.full(len(keep), "Q")
+    return CovarianceStructure.diagonal(len(keep), "Q")
+
+
+def candidate_fixes(
+    model: LinearModel,
+    structure: ResolvedStructure,
+    report: IdentifiabilityReport | None,
+    n_lags: int,
+    *,
+    more_lags: int | None,
+) -> list[Candidate]:
+    """Structures derived from the null space of an unidentifiable design, to be checked.
+
+    In order of preference: more lags (nothing is given up), diagonal
+    covariances, fewer noise inputs (a thinner ``G``), known ``R``, and fixing
+    the parameters that carry the invisible directions (chosen by a pivoted QR
+    of the null-space basis, so that fixing them removes every direction).
+    """
+    out: list[Candidate] = []
+    Qs, Rs = structure.Q, structure.R
+    if more_lags is not None and more_lags > n_lags:
+        out.append((Hint("more_lags", n_lags=more_lags), model, structure, more_lags))
+    if Qs.kind == "full" and Qs.size > 1:
+        diagonal_q = ResolvedStructure(CovarianceStructure.diagonal(Qs.size, "Q"), Rs)
+        out.append((Hint("diagonal", "Q"), model, diagonal_q, n_lags))
+    if Rs.kind == "full" and Rs.size > 1:
+        diagonal_r = ResolvedStructure(Qs, CovarianceStructure.diagonal(Rs.size, "R"))
+        out.append((Hint("diagonal", "R"), model, diagonal_r, n_lags))
+        if Qs.kind == "full" and Qs.size > 1:
+            both = ResolvedStructure(
+                CovarianceStructure.diagonal(Qs.size, "Q"),
+                CovarianceStructure.diagonal(Rs.size, "R"),
+            )
+            out.append((Hint("diagonal", "QR"), model, both, n_lags))
+    if Qs.kind in ("full", "diagonal") and Qs.size > 1 and not model.is_time_varying:
+        for dropped in range(Qs.size):
+            keep = [i for i in range(Qs.size) if i != dropped]
+            thinner = LinearModel(model.F, model.H, G=model.G[:, keep], B=model.B, D=model.D)
+            restricted = ResolvedStructure(_restricted_to_inputs(Qs, keep), Rs)
+            out.append((Hint("drop_inputs", "Q", (str(dropped),)), thinner, restricted, n_lags))
+    if Rs.n_parameters and Qs.n_parameters:
+        known_r = ResolvedStructure(Qs, _without(Rs, range(Rs.n_parameters)))
+        out.append((Hint("known", "R"), model, known_r, n_lags))
+    if report is not None and report.null_space.size:
+        out += _fix_candidates(model, structure, report.null_space, n_lags)
+    return out
+
+
+def _fix_candidates(
+    model: LinearModel, structure: ResolvedStructure, null: FloatArray, n_lags: int
+) -> list[Candidate]:
+    """Fix as many parameters as there are invisible directions, chosen so that none is left."""
+    import scipy.linalg
+
+    d = null.shape[1]
+    k_q = structure.Q.n_parameters
+    choices = []
+    _, _, pivots = scipy.linalg.qr(null.T, pivoting=True, mode="economic")
+    choices.append(sorted(int(i) for i in pivots[:d]))
+    r_rows = np.arange(k_q, structure.n_parameters)
+    if r_rows.size >= d:  # the same, among the R parameters only (a sensor datasheet)
+        _, _, pr = scipy.linalg.qr(null[r_rows].T, pivoting=True, mode="economic")
+        chosen = sorted(int(r_rows[i]) for i in pr[:d])
+        if chosen not in choices:
+            choices.append(chosen)
+    out: list[Candidate] = []
+    for chosen in choices:
+        q_drop = [i for i in chosen if i < k_q]
+        r_drop = [i - k_q for i in chosen if i >= k_q]
+        if not q_drop and len(r_drop) == structure.R.n_parameters:
+            continue  # the same as "R known", already a candidate
+        fixed = ResolvedStructure(_without(structure.Q, q_drop), _without(structure.R, r_drop))
+        names = tuple(structure.names[i] for i in chosen)
+        symbol = "".join(sorted({n[0] for n in names}))
+        out.append((Hint("fix", symbol, names), model, fixed, n_lags))
+    return out
+
+
+def verified(
+    candidates: list[Candidate], is_identifiable: Callable[[Candidate], bool], bound: int
+) -> list[Hint]:
+    """The hints of the candidates that pass the rank test (and the counting bound)."""
+    hints: list[Hint] = []
+    for candidate in candidates:
+        hint, _, structure, _ = candidate
+        k = structure.n_parameters
+        if k == 0 or k > bound or k > MAX_CANDIDATE_PARAMETERS or not is_identifiable(candidate):
+            continue
+        if hint.kind == "drop_inputs" and hints and hints[-1].kind == "drop_inputs":
+            # the thinner-G candidates come one after the other: one hint lists them all
+            hints[-1] = Hint("drop_inputs", "Q", hints[-1].names + hint.names)
+        elif len(hints) < MAX_HINTS:
+            hints.append(hint)
+    return hints
+
+
+def describe_unidentifiable(
+    report: IdentifiabilityReport | None,
+    k: int,
+    hints: Sequence[Hint],
+    vocabulary: Vocabulary,
+    *,
+    bound: int,
+) -> str:
+    """The message of an :class:`~filterpy_noisecov.IdentifiabilityError`.
+
+    ``report`` is None when only the counting bound was checked.
+    """
+    if report is None:
+        parts = [f"Q and R are not identifiable with this structure of {k} parameters."]
+    else:
+        parts = [
+            f"Q and R are not identifiable with this structure: the design matrix has rank "
+            f"{report.rank} for {k} parameters."
+        ]
+    if report is None:
+        pass
+    elif report.negligible:
+        listed = ", ".join(report.negligible)
+        parts.append(
+            f"{listed} {'has' if len(report.negligible) == 1 else 'have'} no effect on the "
+            "measurements (design column at round-off level)."
+        )
+    directions = [] if report is None else report.describe_null_space()
+    if directions:
+        shown = "; ".join(directions[:MAX_DIRECTIONS_SHOWN])
+        more = len(directions) - MAX_DIRECTIONS_SHOWN
+        parts.append(
+            f"The autocovariances do not change along {shown}"
+            + (f" (and {more} more direction(s))." if more > 0 else ".")
+        )
+    if k > bound:
+        parts.append(
+            f"At most n*p + p(p+1)/2 = {bound} parameters are identifiable from z alone; "
+            f"this structure has {k}."
+        )
+    if hints:
+        parts.append(
+            "Fix (each checked to be identifiable): "
+            + "; or ".join(vocabulary.render(h) for h in hints)
+            + "."
+        )
+    else:
+        parts.append(
+            "None of the simpler structures tried (diagonal Q or R, fewer noise inputs, known "
+            "R, fixed entries, more lags) is identifiable: the model itself (F, H, G) cannot "
+            "separate these noise sources; describe the noise with fewer, better-placed inputs G."
+        )
+    return " ".join(parts)

@@ -1,0 +1,259 @@
+"""From an estimate to a filter: the usable covariances, their gains, and the before/after checks.
+
+This is what every tuning interface (filterpy, python-control, the command
+line) shares: the estimate is turned into a usable filter by the documented
+rules of :mod:`filterpy_noisecov._gain` (R floor, stability margin), the
+innovations of the original and the tuned filter are tested for whiteness and
+consistency (NIS) on the same data, and anything the caller should not miss
+becomes a :class:`~filterpy_noisecov.TuningWarning` with the figures.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import scipy.stats
+
+from ._gain import UsableFilter, burn_in_for, closed_loop_matrix, usable_filter
+from ._innovations import fixed_gain_innovations
+from ._linalg import FloatArray
+from ._model import LinearModel
+from ._result import NoiseCovEstimate, _freeze, _jsonable
+from ._warnings import warn
+from .diagnostics import WhitenessReport, whiteness
+from .exceptions import NoiseCovError, TuningWarning
+
+__all__ = ["TEST_LEVEL", "TuningReport", "tuning_report"]
+
+#: A tuned filter whose innovations fail a test at this level gets a TuningWarning.
+TEST_LEVEL = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class TuningReport:
+    """What tuning found: the new Q and R, how they were obtained, and the diagnostics.
+
+    Arrays are read-only.
+
+    Attributes
+    ----------
+    Q : (g, g) ndarray
+        Tuned process-noise covariance in the caller's coordinates (the
+        filter's own ``Q`` for filterpy; disturbance coordinates for
+        python-control), including any lift (see ``adjustments``).
+    R : (p, p) ndarray
+        Tuned measurement-noise covariance (positive definite; floored).
+    filter_gain, predictor_gain : ndarray
+        Steady-state gains of the tuned covariances (filterpy's ``K`` is the
+        filter gain; ``control.dlqe`` returns the predictor gain).
+    prior_covariance : (n, n) ndarray
+        Steady-state prior covariance ``P`` of the tuned filter.
+    estimate : NoiseCovEstimate
+        The estimate itself (Q, R in the estimator's coordinates, with its
+        standard errors, boundary flags and passes).
+    iterations : int
+        Estimation passes (re-estimation with the gain of the previous estimate).
+    converged : bool
+        True when the last pass changed no parameter by more than the
+        tolerance times its standard error (one-pass estimators: True unless
+        they diverged).
+    standard_errors : (k,) ndarray
+        Standard errors of the estimated entries (``estimate.entry_names``).
+    before, after : WhitenessReport or None
+        Innovation diagnostics of the original and the tuned steady-state filter
+        on the same data (None without a stabilising gain or without the
+        measurements).
+    q_scale : float or None
+        With ``q_structure="scale"``: the factor applied to the original ``Q``.
+    adjustments : tuple of str
+        What was changed to make the filter usable (R floor, Q lift), each
+        with its figures; empty when the estimate was used as it is.
+    time_constant : float
+        Time constant of the tuned filter's error dynamics, in samples.
+    model_Q : ndarray
+        The tuned ``Q`` in the estimator's model coordinates (the noise input
+        ``G`` of the model; for a continuous system the sampled covariance).
+    """
+
+    Q: FloatArray
+    R: FloatArray
+    filter_gain: FloatArray
+    predictor_gain: FloatArray
+    prior_covariance: FloatArray
+    estimate: NoiseCovEstimate
+    iterations: int
+    converged: bool
+    standard_errors: FloatArray
+    before: WhitenessReport | None
+    after: WhitenessReport | None
+    q_scale: float | None
+    adjustments: tuple[str, ...] = ()
+    time_constant: float = float("nan")
+    model_Q: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("Q", "R", "filter_gain", "predictor_gain", "prior_covariance", "model_Q"):
+            object.__setattr__(self, name, _freeze(getattr(self, name)))
+        object.__setattr__(self, "standard_errors", _freeze(self.standard_errors))
+
+    def summary(self) -> str:
+        """Readable report: estimate, passes, standard errors, before/after diagnostics."""
+        lines = [
+            f"Tuning: {self.iterations} estimation pass(es), "
+            f"{'converged' if self.converged else 'NOT converged'}",
+            "  Q =\n" + _indent(self.Q),
+            "  R =\n" + _indent(self.R),
+        ]
+        if self.q_scale is not None:
+            lines.append(f"  Q = {self.q_scale:.6g} x the original Q")
+        est = self.estimate
+        entries = np.atleast_1d(np.asarray(est.entries))
+        if len(self.standard_errors) == len(est.entry_names):
+            lines.append("  estimate (standard error):")
+            lines += [
+                f"    {n:>16s} = {t:.6g} ({s:.3g})"
+                for n, t, s in zip(est.entry_names, entries, self.standard_errors, strict=True)
+            ]
+        ident = getattr(est, "identifiability", None)
+        if ident is not None:
+            lines.append(
+                f"  identifiability: rank {ident.rank}/{ident.n_parameters}, "
+                f"condition number {ident.condition_number:.3g}"
+            )
+        lines += est._boundary_lines()
+        lines += [f"  adjusted: {line}" for line in self.adjustments]
+        lines.append(f"  tuned filter time constant: {self.time_constant:.3g} samples")
+        for label, report in (("before", self.before), ("after", self.after)):
+            lines.append(f"  {label}: " + (report.summary() if report else "no stabilising gain"))
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dictionary."""
+        data: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
+        return dict(_jsonable(data))
+
+    def plot_autocorrelation(self, path: str | None = None) -> Any:
+        """Figure of the innovation autocorrelation before and after tuning."""
+        from .diagnostics import plot_autocorrelation
+
+        reports = {k: v for k, v in (("before", self.before), ("after", self.after)) if v}
+        return plot_autocorrelation(reports, path)
+
+
+def _indent(matrix: FloatArray) -> str:
+    return "\n".join(
+        "    " + line for line in np.array2string(np.asarray(matrix), precision=6).splitlines()
+    )
+
+
+def diagnose(
+    model: LinearModel,
+    z: FloatArray,
+    usable: UsableFilter,
+    *,
+    inputs: FloatArray | None,
+    x0: FloatArray | None,
+) -> WhitenessReport:
+    """Whiteness and NIS of a usable steady-state filter's innovations on the data."""
+    u = np.zeros((*z.shape[:-1], model.n_inputs)) if inputs is None else inputs
+    start = np.zeros(model.n_states) if x0 is None else x0
+    e = fixed_gain_innovations(model, z, usable.gain.filter_gain, u, start)
+    burn = burn_in_for(closed_loop_matrix(model, usable.gain.filter_gain), e.shape[0])
+    return whiteness(e, usable.gain.innovation_covariance, burn_in=burn)
+
+
+def _failed_tests(report: WhitenessReport) -> str:
+    """The innovation tests the tuned filter fails at TEST_LEVEL, with the figures ('' if none)."""
+    problems = []
+    if report.p_value < TEST_LEVEL:
+        problems.append(
+            f"not white (portmanteau {report.portmanteau:.1f} on {report.dof} dof, "
+            f"p = {report.p_value:.2g})"
+        )
+    if report.nis_mean is not None:
+        dof = report.n_samples * report.autocorrelation.shape[-1]
+        lo, hi = scipy.stats.chi2.ppf([TEST_LEVEL / 2, 1 - TEST_LEVEL / 2], dof) / report.n_samples
+        if not lo <= report.nis_mean <= hi:
+            problems.append(
+                f"inconsistent (mean NIS {report.nis_mean:.3g}, expected {lo:.3g} .. {hi:.3g})"
+            )
+    return " and ".join(problems)
+
+
+def tuning_report(
+    model: LinearModel,
+    z: FloatArray | None,
+    estimate: NoiseCovEstimate,
+    start: tuple[FloatArray, FloatArray],
+    *,
+    to_caller: Callable[[FloatArray], FloatArray],
+    inputs: FloatArray | None,
+    x0: FloatArray | None,
+    n_samples: int,
+    q_scale: float | None = None,
+) -> TuningReport:
+    """The usable filter of ``estimate``, its gains and the before/after diagnostics on ``z``.
+
+    ``start`` holds the covariances the caller started from (model
+    coordinates); ``to_caller`` maps a model-coordinate ``Q`` to the caller's
+    (e.g. ``G Q G^T`` for a filterpy filter). ``z`` None skips the diagnostics
+    (only innovations were logged).
+    """
+    k_q = len([n for n in estimate.entry_names if n.startswith("Q")])
+    se = np.asarray(estimate.standard_errors)
+    scale = float(np.nanmax(se[:k_q], initial=0.0)) if k_q else 0.0
+    usable = usable_filter(model, estimate.Q, estimate.R, n_samples=n_samples, q_scale=scale)
+    adjustments = tuple(usable.describe())
+    before = after = None
+    if z is not None:
+        try:
+            old = usable_filter(model, start[0], start[1], n_samples=n_samples)
+            before = diagnose(model, z, old, inputs=inputs, x0=x0)
+        except NoiseCovError:
+            before = None
+        after = diagnose(model, z, usable, inputs=inputs, x0=x0)
+    _warn(usable, after)
+    converged = getattr(estimate, "refinement_converged", None)
+    diverged = np.any(getattr(estimate, "diverged", False))
+    return TuningReport(
+        Q=to_caller(usable.Q),
+        R=usable.R,
+        filter_gain=usable.gain.filter_gain,
+        predictor_gain=usable.gain.predictor_gain,
+        prior_covariance=usable.gain.prior_covariance,
+        estimate=estimate,
+        iterations=int(getattr(estimate, "passes", 1)),
+        converged=bool(converged) if converged is not None else not diverged,
+        standard_errors=se,
+        before=before,
+        after=after,
+        q_scale=q_scale,
+        adjustments=adjustments,
+        time_constant=usable.time_constant,
+        model_Q=usable.Q,
+    )
+
+
+def _warn(usable: UsableFilter, after: WhitenessReport | None) -> None:
+    """TuningWarning for a lifted Q, a filter the log cannot validate, or failed tests."""
+    if usable.q_lift > 0 or not usable.margin_met:
+        lines = [line for line in usable.describe() if not line.startswith("R's")]
+        warn(
+            "the tuned filter needed an adjustment to be usable: " + "; ".join(lines) + ".",
+            TuningWarning,
+        )
+    if after is not None:
+        failed = _failed_tests(after)
+        if failed:
+            warn(
+                f"the tuned filter's innovations on the log are {failed} at the "
+                f"{TEST_LEVEL:g} level: the model (F, H, G) or the structure may not fit the "
+                "data; see report.after and report.plot_autocorrelation().",
+                TuningWarning,
+            )
