@@ -26,6 +26,7 @@ Both adjustments are reported, never hidden.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -326,6 +327,8 @@ def usable_filter(
     *,
     n_samples: int,
     q_scale: float | None = None,
+    consistent: Callable[[SteadyStateGain], bool] | None = None,
+    directions: FloatArray | None = None,
 ) -> UsableFilter:
     """The steady-state filter of an estimate, floored and lifted by the module's rules.
 
@@ -340,6 +343,16 @@ def usable_filter(
     q_scale : float, optional
         Size of a plausible change of ``Q`` (e.g. its largest standard error);
         where the search for a lift starts. Defaults to ``Q``'s largest eigenvalue.
+    consistent : callable, optional
+        A test of a candidate filter against the data (e.g. its NIS on the log).
+        When ``Q`` has liftable directions and the filter fails the test, ``Q``
+        is raised along them by the smallest amount that passes it (a direction
+        the data allow to be zero but whose filter the same data reject).
+        Ignored when no lift passes it.
+    directions : (g, d) array, optional
+        Orthonormal directions along which ``Q`` may be raised; default: its
+        zero-eigenvalue directions (e.g. those within two standard errors of
+        zero, see :func:`filterpy_noisecov._uncertainty.weak_directions`).
 
     Returns
     -------
@@ -368,59 +381,67 @@ def usable_filter(
     limit = n_samples / MIN_TIME_CONSTANTS
     w, v = np.linalg.eigh(Q_psd)
     scale_q = max(float(w.max(initial=0.0)), q_scale or 0.0)
-    null = v[:, w <= Q_NULL_RTOL * scale_q] if w.size else v[:, :0]
-    directions = null if null.shape[1] else np.zeros((model.n_noise, 0))
-    gain: SteadyStateGain | None = None
-    try:
-        gain = _dare_gain(model, Q_psd, R_use)
-        tau = _time_constant(model, gain)
-    except ModelError:
-        if not directions.shape[1]:
-            raise
-        tau = float(np.inf)  # no stabilising gain yet: lifting Q may give one
-    if gain is not None and (tau <= limit or not directions.shape[1]):
-        return UsableFilter(Q_psd, R_use, gain, floor, r_raised, 0.0, directions[:, :0], tau, limit)
-    lift, gain, tau = _smallest_lift(model, Q_psd, R_use, directions, limit, scale_q)
-    Q_out = Q_psd + lift * directions @ directions.T
-    return UsableFilter(Q_out, R_use, gain, floor, r_raised, lift, directions, tau, limit)
+    if directions is None:
+        directions = v[:, w <= Q_NULL_RTOL * scale_q] if w.size else np.zeros((model.n_noise, 0))
 
-
-def _smallest_lift(
-    model: LinearModel,
-    Q: FloatArray,
-    R: FloatArray,
-    directions: FloatArray,
-    limit: float,
-    scale: float,
-) -> tuple[float, SteadyStateGain, float]:
-    """Smallest ``d`` (to 5 %) with ``Q + d V V^T`` meeting the time-constant limit."""
-    projector = directions @ directions.T
-    start = 1e-6 * (scale if scale > 0 else float(np.abs(R).max()) or 1.0)
-
-    def attempt(lift: float) -> tuple[SteadyStateGain, float] | None:
+    def build(lift: float) -> UsableFilter | None:
+        Q_lift = Q_psd + lift * directions @ directions.T
         try:
-            gain = _dare_gain(model, Q + lift * projector, R)
+            gain = _dare_gain(model, Q_lift, R_use)
         except ModelError:
             return None
-        return gain, _time_constant(model, gain)
+        tau = _time_constant(model, gain)
+        used = directions if lift > 0 else directions[:, :0]
+        return UsableFilter(Q_lift, R_use, gain, floor, r_raised, lift, used, tau, limit)
 
-    low, high, best = 0.0, start, attempt(start)
-    for _ in range(40):  # grow by 10 until the margin is met
-        if best is not None and best[1] <= limit:
+    plain = build(0.0)
+    if not directions.shape[1]:
+        if plain is None:
+            _dare_gain(model, Q_psd, R_use)  # raises the ModelError that explains why
+        return plain  # type: ignore[return-value]
+    start = 1e-6 * (scale_q if scale_q > 0 else float(np.abs(R_use).max()) or 1.0)
+    usable = plain
+    if usable is None or not usable.margin_met:
+        usable = _smallest(build, lambda u: u.margin_met, start)
+        if usable is None:
+            raise ModelError(
+                "no usable filter exists for this estimate: even with Q raised along its zero "
+                "directions the filter does not forget its start within a tenth of the log; "
+                "check that every unstable mode of F is observable through H."
+            )
+    if consistent is not None and not consistent(usable.gain):
+        better = _smallest(
+            build, lambda u: u.margin_met and consistent(u.gain), max(usable.q_lift, start)
+        )
+        usable = better if better is not None else usable
+    return usable
+
+
+def _smallest(
+    build: Callable[[float], UsableFilter | None],
+    accept: Callable[[UsableFilter], bool],
+    start: float,
+) -> UsableFilter | None:
+    """The filter of the smallest lift (to 5 %) that ``accept`` passes, or None.
+
+    Grows the lift by 10 from ``start`` (at most 1e12 times), then bisects in
+    log scale; assumes a larger lift passes more easily, as a larger Q makes
+    a faster, less confident filter.
+    """
+    low, high = 0.0, start
+    best = build(high)
+    for _ in range(12):
+        if best is not None and accept(best):
             break
         low, high = high, high * 10.0
-        best = attempt(high)
-    if best is None or best[1] > limit:
-        raise ModelError(
-            "no usable filter exists for this estimate: even with Q raised along its zero "
-            "directions the filter does not forget its start within a tenth of the log; "
-            "check that every unstable mode of F is observable through H."
-        )
-    while high > 1.05 * max(low, 1e-300) and low > 0:  # bisect in log scale
-        middle = np.sqrt(low * high)
-        trial = attempt(middle)
-        if trial is not None and trial[1] <= limit:
+        best = build(high)
+    else:
+        return None
+    while low > 0 and high > 1.05 * low:
+        middle = float(np.sqrt(low * high))
+        trial = build(middle)
+        if trial is not None and accept(trial):
             high, best = middle, trial
         else:
             low = middle
-    return high, best[0], best[1]
+    return best

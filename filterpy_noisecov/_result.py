@@ -157,6 +157,9 @@ class NoiseCovEstimate:
     notes : tuple of str
         Anything the caller should know that is not an error (e.g. skipped
         standard errors).
+    structure : ResolvedStructure
+        The parametrisation of ``Q`` and ``R`` that was fitted (linear
+        coordinates: the ``entries``).
     """
 
     Q: FloatArray
@@ -172,6 +175,7 @@ class NoiseCovEstimate:
     parameter_covariance: FloatArray
     on_boundary: Any
     notes: tuple[str, ...]
+    structure: Any = field(repr=False)
 
     _array_fields: ClassVar[tuple[str, ...]] = (
         "Q",
@@ -320,8 +324,6 @@ class CMEstimate(NoiseCovEstimate):
     sample_autocovariance, fitted_autocovariance : ndarray
         ``(n_lags, p, p)`` (or batched) sample and fitted autocovariances.
     identifiability : IdentifiabilityReport
-    structure : ResolvedStructure
-        The parametrisation of ``Q`` and ``R`` that was fitted.
     passes : int
         Estimation passes (more than one when refined).
     refinement_converged : bool or None
@@ -343,7 +345,6 @@ class CMEstimate(NoiseCovEstimate):
     sample_autocovariance: FloatArray
     fitted_autocovariance: FloatArray
     identifiability: IdentifiabilityReport
-    structure: Any = field(repr=False)
     passes: int = 1
     refinement_converged: bool | None = None
     pass_history: tuple[FloatArray, ...] = ()

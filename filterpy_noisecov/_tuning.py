@@ -12,16 +12,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.stats
 
-from ._gain import UsableFilter, burn_in_for, closed_loop_matrix, usable_filter
+from ._gain import SteadyStateGain, UsableFilter, burn_in_for, closed_loop_matrix, usable_filter
 from ._innovations import fixed_gain_innovations
 from ._linalg import FloatArray
 from ._model import LinearModel
 from ._result import NoiseCovEstimate, _freeze, _jsonable
+from ._uncertainty import WEAK_K_SIGMA, weak_directions
 from ._warnings import warn
 from .diagnostics import WhitenessReport, whiteness
 from .exceptions import NoiseCovError, TuningWarning
@@ -155,34 +156,104 @@ def _indent(matrix: FloatArray) -> str:
 def diagnose(
     model: LinearModel,
     z: FloatArray,
-    usable: UsableFilter,
+    gain: SteadyStateGain,
     *,
     inputs: FloatArray | None,
     x0: FloatArray | None,
 ) -> WhitenessReport:
-    """Whiteness and NIS of a usable steady-state filter's innovations on the data."""
+    """Whiteness and NIS of a steady-state filter's innovations on the data."""
     u = np.zeros((*z.shape[:-1], model.n_inputs)) if inputs is None else inputs
     start = np.zeros(model.n_states) if x0 is None else x0
-    e = fixed_gain_innovations(model, z, usable.gain.filter_gain, u, start)
-    burn = burn_in_for(closed_loop_matrix(model, usable.gain.filter_gain), e.shape[0])
-    return whiteness(e, usable.gain.innovation_covariance, burn_in=burn)
+    e = fixed_gain_innovations(model, z, gain.filter_gain, u, start)
+    burn = burn_in_for(closed_loop_matrix(model, gain.filter_gain), e.shape[0])
+    return whiteness(e, gain.innovation_covariance, burn_in=burn)
 
 
-def _failed_tests(report: WhitenessReport) -> str:
+def _nis_upper(report: WhitenessReport) -> float:
+    """Upper TEST_LEVEL limit of the mean NIS of a correct filter (chi-square)."""
+    dof = report.n_samples * report.autocorrelation.shape[-1]
+    return float(scipy.stats.chi2.isf(TEST_LEVEL / 2, dof) / report.n_samples)
+
+
+class Expected(NamedTuple):
+    """What the innovation tests of a filter should show if the truth is the estimate
+    up to its standard errors (the null hypothesis of the tuning checks)."""
+
+    portmanteau_mean: float
+    portmanteau_sd: float
+    nis_mean: float
+    nis_sd: float
+
+    def limits(self) -> tuple[float, float, float]:
+        """Upper limit of the portmanteau statistic and the NIS interval, at TEST_LEVEL."""
+        z1 = float(scipy.stats.norm.isf(TEST_LEVEL))
+        z2 = float(scipy.stats.norm.isf(TEST_LEVEL / 2))
+        return (
+            self.portmanteau_mean + z1 * self.portmanteau_sd,
+            self.nis_mean - z2 * self.nis_sd,
+            self.nis_mean + z2 * self.nis_sd,
+        )
+
+
+def expected_tests(
+    model: LinearModel,
+    gain: SteadyStateGain,
+    estimate: NoiseCovEstimate,
+    n_samples: int,
+    n_lags: int,
+) -> Expected:
+    """Mean and spread of the portmanteau statistic and the mean NIS of ``gain``'s
+    innovations when the true ``(Q, R)`` is ``estimate`` plus an error with the
+    estimate's own covariance.
+
+    The innovations of a fixed gain have autocovariances linear in ``(Q, R)``
+    (``C_j = C_j(estimate) + sum_i delta_i A_ij``), so with ``delta ~ N(0, Sigma)``
+    the statistic ``N sum_j tr(C_j^T S^-1 C_j S^-1)`` has mean
+    ``dof + N (b^T M b + tr(M Sigma))`` (``b`` the lags of the estimate itself,
+    nonzero when the filter was floored) and the mean NIS ``tr(S^-1 C_0) / p``
+    ... a mean and a spread from the same linear map. Without a usable covariance
+    (NaN) the plain white-noise values are returned.
+    """
+    from ._autocovariance import AutocovarianceMap
+
+    p = model.n_outputs
+    S_inv = np.linalg.inv(gain.innovation_covariance)
+    dof = p * p * n_lags
+    sigma = np.asarray(estimate.parameter_covariance)
+    structure = estimate.structure
+    mapping = AutocovarianceMap(model, gain.filter_gain, n_lags + 1)
+    C_q, C_r = mapping(structure.Q.basis, structure.R.basis)
+    basis = np.concatenate([C_q, C_r])  # (k, lags + 1, p, p): d C_j / d theta_i
+    C_q0, C_r0 = mapping(np.asarray(estimate.Q)[None], np.asarray(estimate.R)[None])
+    centre = C_q0[0] + C_r0[0]  # the lags if the estimate were the truth
+    W = np.einsum("ab,jbc->jac", S_inv, centre[1:])  # S^-1 C_j
+    bias = n_samples * float(np.einsum("jab,jba->", W, W))
+    nis_mean = float(np.trace(S_inv @ centre[0]))
+    if not np.all(np.isfinite(sigma)):
+        return Expected(dof + bias, np.sqrt(2.0 * dof), nis_mean, np.sqrt(2.0 * p / n_samples))
+    V = np.einsum("ab,ijbc->ijac", S_inv, basis[:, 1:])  # S^-1 A_ij
+    M = n_samples * np.einsum("ijab,ljba->il", V, V)
+    MS = M @ sigma
+    mean = dof + bias + float(np.trace(MS))
+    var = 2.0 * dof + 2.0 * float(np.trace(MS @ MS))
+    g = np.einsum("ab,iba->i", S_inv, basis[:, 0])
+    nis_var = 2.0 * p / n_samples + float(g @ sigma @ g)
+    return Expected(mean, float(np.sqrt(var)), nis_mean, float(np.sqrt(nis_var)))
+
+
+def _failed_tests(report: WhitenessReport, expected: Expected) -> str:
     """The innovation tests the tuned filter fails at TEST_LEVEL, with the figures ('' if none)."""
     problems = []
-    if report.p_value < TEST_LEVEL:
+    limit, lo, hi = expected.limits()
+    if report.portmanteau > limit:
         problems.append(
-            f"not white (portmanteau {report.portmanteau:.1f} on {report.dof} dof, "
-            f"p = {report.p_value:.2g})"
+            f"not white (portmanteau {report.portmanteau:.1f} on {report.dof} dof, above "
+            f"{limit:.1f}, the {1 - TEST_LEVEL:.1%} limit with the estimate's standard errors)"
         )
-    if report.nis_mean is not None:
-        dof = report.n_samples * report.autocorrelation.shape[-1]
-        lo, hi = scipy.stats.chi2.ppf([TEST_LEVEL / 2, 1 - TEST_LEVEL / 2], dof) / report.n_samples
-        if not lo <= report.nis_mean <= hi:
-            problems.append(
-                f"inconsistent (mean NIS {report.nis_mean:.3g}, expected {lo:.3g} .. {hi:.3g})"
-            )
+    if report.nis_mean is not None and not lo <= report.nis_mean <= hi:
+        problems.append(
+            f"inconsistent (mean NIS {report.nis_mean:.3g}, expected {lo:.3g} .. {hi:.3g})"
+        )
     return " and ".join(problems)
 
 
@@ -208,17 +279,41 @@ def tuning_report(
     k_q = len([n for n in estimate.entry_names if n.startswith("Q")])
     se = np.asarray(estimate.standard_errors)
     scale = float(np.nanmax(se[:k_q], initial=0.0)) if k_q else 0.0
-    usable = usable_filter(model, estimate.Q, estimate.R, n_samples=n_samples, q_scale=scale)
+
+    weak = weak_directions(
+        estimate.structure, np.asarray(estimate.Q), np.asarray(estimate.parameter_covariance)
+    )
+
+    def consistent(gain: SteadyStateGain) -> bool:
+        """The filter is not overconfident on the log: its mean NIS is below the upper
+        TEST_LEVEL limit of a correct filter (not widened by the estimate's uncertainty,
+        which is large exactly where a filter is fragile)."""
+        report = diagnose(model, z, gain, inputs=inputs, x0=x0)  # type: ignore[arg-type]
+        return report.nis_mean is None or report.nis_mean <= _nis_upper(report)
+
+    usable = usable_filter(
+        model,
+        estimate.Q,
+        estimate.R,
+        n_samples=n_samples,
+        q_scale=scale,
+        consistent=None if z is None else consistent,
+        directions=weak[0],
+    )
     adjustments = tuple(usable.describe())
     before = after = None
     if z is not None:
         try:
             old = usable_filter(model, start[0], start[1], n_samples=n_samples)
-            before = diagnose(model, z, old, inputs=inputs, x0=x0)
+            before = diagnose(model, z, old.gain, inputs=inputs, x0=x0)
         except NoiseCovError:
             before = None
-        after = diagnose(model, z, usable, inputs=inputs, x0=x0)
-    _warn(usable, after)
+        after = diagnose(model, z, usable.gain, inputs=inputs, x0=x0)
+    expected = None
+    if after is not None:
+        lags = after.autocorrelation.shape[0]
+        expected = expected_tests(model, usable.gain, estimate, after.n_samples, lags)
+    _warn(usable, float(np.max(weak[1], initial=0.0)), after, expected)
     converged = getattr(estimate, "refinement_converged", None)
     diverged = np.any(getattr(estimate, "diverged", False))
     return TuningReport(
@@ -240,20 +335,30 @@ def tuning_report(
     )
 
 
-def _warn(usable: UsableFilter, after: WhitenessReport | None) -> None:
-    """TuningWarning for a lifted Q, a filter the log cannot validate, or failed tests."""
-    if usable.q_lift > 0 or not usable.margin_met:
+def _warn(
+    usable: UsableFilter,
+    lift_se: float,
+    after: WhitenessReport | None,
+    expected: Expected | None,
+) -> None:
+    """TuningWarning for a lift beyond the estimate's uncertainty, a filter the log
+    cannot validate, or innovation tests that fail by more than the uncertainty explains.
+
+    ``lift_se`` is the largest standard error of Q along the directions that may be
+    lifted: a lift within WEAK_K_SIGMA of them stays inside what the data allow.
+    """
+    if usable.q_lift > WEAK_K_SIGMA * lift_se or not usable.margin_met:
         lines = [line for line in usable.describe() if not line.startswith("R's")]
         warn(
             "the tuned filter needed an adjustment to be usable: " + "; ".join(lines) + ".",
             TuningWarning,
         )
-    if after is not None:
-        failed = _failed_tests(after)
+    if after is not None and expected is not None:
+        failed = _failed_tests(after, expected)
         if failed:
             warn(
-                f"the tuned filter's innovations on the log are {failed} at the "
-                f"{TEST_LEVEL:g} level: the model (F, H, G) or the structure may not fit the "
-                "data; see report.after and report.plot_autocorrelation().",
+                f"the tuned filter's innovations on the log are {failed}: more than the "
+                "estimate's own uncertainty explains, so the model (F, H, G) or the structure "
+                "may not fit the data; see report.after and report.plot_autocorrelation().",
                 TuningWarning,
             )

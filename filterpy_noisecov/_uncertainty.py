@@ -31,6 +31,7 @@ __all__ = [
     "relative_standard_errors",
     "warn_boundary",
     "warn_short_log",
+    "weak_directions",
 ]
 
 #: A parameter whose standard error exceeds this fraction of its size triggers a ShortLogWarning.
@@ -157,6 +158,32 @@ def boundary_mask(matrices: FloatArray, scale: FloatArray) -> FloatArray:
     eigval = np.linalg.eigvalsh(0.5 * (matrices + np.swapaxes(matrices, -1, -2)))
     top = np.maximum(eigval[..., -1:] if eigval.shape[-1] else 0.0, scale[..., None])
     return np.asarray(eigval <= BOUNDARY_RTOL * top)
+
+
+#: An eigen-direction of Q within this many standard errors of zero may be raised by a floor.
+WEAK_K_SIGMA = 2.0
+
+
+def weak_directions(
+    structure: ResolvedStructure, Q: FloatArray, covariance: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Eigenvectors of ``Q`` whose eigenvalue is within WEAK_K_SIGMA standard errors of zero.
+
+    The eigenvalue ``v^T Q v`` changes with the parameters as ``v^T B_j v``
+    (``B_j`` the Q basis matrices), so its standard error follows from the
+    parameter covariance of the Q part (delta method). Such a direction is one
+    the data cannot tell from zero noise. Returns the ``(g, d)`` orthonormal
+    directions and the ``(d,)`` standard errors of Q along them.
+    """
+    w, v = np.linalg.eigh(0.5 * (Q + Q.T))
+    k_q = structure.Q.n_parameters
+    if not k_q or not np.all(np.isfinite(covariance[:k_q, :k_q])):
+        zero = w <= BOUNDARY_RTOL * max(float(w.max(initial=0.0)), 1e-300)
+        return np.asarray(v[:, zero]), np.zeros(int(zero.sum()))
+    grad = np.einsum("ai,jab,bi->ij", v, structure.Q.basis, v)  # (g, k_q)
+    se = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", grad, covariance[:k_q, :k_q], grad), 0.0))
+    weak = w <= WEAK_K_SIGMA * se
+    return np.asarray(v[:, weak]), np.asarray(se[weak])
 
 
 def warn_short_log(

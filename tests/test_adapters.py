@@ -362,10 +362,8 @@ def test_time_response_data_is_transposed(plant):
     w = rng.standard_normal(n) * np.sqrt(Q[0, 0])
     resp = control.forced_response(truth_sys, T=np.arange(n) * 0.1, U=np.vstack([u[:n, 0], w]))
     assert resp.outputs.shape == (2, n)
-    # The response has no measurement noise at all: R's estimate is zero, a boundary answer,
-    # and with both states measured exactly the first output's innovation is zero up to the
-    # floor, so the tuned filter's innovations are not white and it says so.
-    with expect_warnings(BoundaryWarning, TuningWarning):
+    # the response has no measurement noise at all: R's estimate is zero, a boundary answer
+    with expect_warnings(BoundaryWarning):
         est = estimate_statespace(
             sys, resp, inputs=u[:n], disturbance_inputs=["w"], r_structure="diagonal", burn_in=10
         )

@@ -433,7 +433,22 @@ def estimate_cm(
                 "the estimate (lower variance when the guesses are far off)",
             )
         return replace(est, notes=est.notes + notes)
-    return _refined(model, one_pass, start_gain, gain_source, notes, max_iterations, tolerance)
+    start_covariances = None
+    if filter_gain is None:
+        start_covariances = (
+            as_covariance(Q0, "Q0", model.n_noise),
+            as_covariance(R0, "R0", model.n_outputs),
+        )
+    return _refined(
+        model,
+        one_pass,
+        start_gain,
+        gain_source,
+        notes,
+        max_iterations,
+        tolerance,
+        start_covariances,
+    )
 
 
 def _refined(
@@ -444,20 +459,25 @@ def _refined(
     notes: tuple[str, ...],
     max_iterations: int,
     tolerance: float,
+    start: tuple[FloatArray, FloatArray] | None,
 ) -> CMEstimate:
     """Re-estimate with the gain of each estimate until it stops moving (see estimate_cm).
 
     The gain of the next pass is the usable filter (R floored, stability
-    margin, see :mod:`filterpy_noisecov._gain`) of ``Q_hat + 0.01 Q_prev`` and
-    ``R_hat + 0.01 R_prev`` (``Q_prev``, ``R_prev``: the covariances behind the
-    current gain). A noisy first pass from a far-off filter often projects to a
-    singular ``Q_hat``; the 1 % memory and the margin keep every gain stabilising
-    and cost nothing at the fixed point. Only the last pass's warnings are issued.
+    margin, see :mod:`filterpy_noisecov._gain`) of ``Q_mean + 0.01 Q_prev`` and
+    ``R_mean + 0.01 R_prev``: ``Q_mean`` averages the last two estimates (the
+    estimate-then-gain map often overshoots, so plain iteration oscillates about
+    its fixed point; the average converges), ``Q_prev``, ``R_prev`` are the
+    covariances behind the current gain (``start``, e.g. ``Q0``, ``R0``, at
+    first). A noisy first pass from a far-off filter often projects to a
+    singular ``Q_hat``; the 1 % memory and the margin keep every gain
+    stabilising and cost nothing at the fixed point. Only the last pass's
+    warnings are issued.
     """
     gain, source = start_gain, gain_source
     history: list[FloatArray] = []
     previous: CMEstimate | None = None
-    Q_prev = R_prev = None
+    Q_prev, R_prev = (None, None) if start is None else start
     moved = np.inf
     for passes in range(1, max_iterations + 1):
         with collected() as caught:
@@ -468,11 +488,13 @@ def _refined(
             moved = float(np.max(np.abs(history[-1] - history[-2]) / se))
             if moved <= tolerance:
                 break
-        previous = est
         if passes == max_iterations:
             break
-        Q_next = np.asarray(est.Q) if Q_prev is None else est.Q + GAIN_MEMORY * Q_prev
-        R_next = np.asarray(est.R) if R_prev is None else est.R + GAIN_MEMORY * R_prev
+        Q_mean = est.Q if previous is None else 0.5 * (est.Q + previous.Q)
+        R_mean = est.R if previous is None else 0.5 * (est.R + previous.R)
+        previous = est
+        Q_next = np.asarray(Q_mean) if Q_prev is None else Q_mean + GAIN_MEMORY * Q_prev
+        R_next = np.asarray(R_mean) if R_prev is None else R_mean + GAIN_MEMORY * R_prev
         try:
             usable = usable_filter(
                 model, Q_next, R_next, n_samples=est.n_samples, q_scale=_q_scale(est)

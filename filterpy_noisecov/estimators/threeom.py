@@ -799,6 +799,7 @@ def _result(
         log_likelihood=pick(out.loglik),
         trajectory=trajectory,
         innovation_covariance=pick(out.innovation_covariance),
+        structure=structure,
     )
 
 
