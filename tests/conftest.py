@@ -1,4 +1,13 @@
-"""Shared fixtures and the Hypothesis profiles (``ci`` is selected by .ci/run)."""
+"""Shared fixtures and the Hypothesis profiles.
+
+The default profile (what ``python -m pytest`` runs, on every machine) is
+deterministic: the examples are derived from each test function, not from a
+random seed or a local example database, so the README's test command gives the
+same verdict everywhere. Explore with ``--hypothesis-seed=N`` (switches to the
+``random`` profile, since a derandomized run ignores the seed) or
+``HYPOTHESIS_PROFILE=random`` / ``thorough``. A failure found that way is a bug
+to fix (and a case to add), never to hide.
+"""
 
 from __future__ import annotations
 
@@ -8,17 +17,18 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
-settings.register_profile(
-    "ci",
-    derandomize=True,
-    max_examples=40,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow],
-    print_blob=True,
-)
-settings.register_profile("dev", max_examples=60, deadline=None)
-settings.register_profile("thorough", max_examples=2000, deadline=None)
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+_COMMON = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow], "print_blob": True}
+settings.register_profile("default", derandomize=True, database=None, max_examples=40, **_COMMON)
+settings.register_profile("random", max_examples=40, **_COMMON)
+settings.register_profile("thorough", max_examples=2000, **_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """``--hypothesis-seed`` means "explore with this seed": use the random profile."""
+    seed = config.getoption("hypothesis_seed", default=None)
+    if seed is not None and "HYPOTHESIS_PROFILE" not in os.environ:
+        settings.load_profile("random")
 
 
 @pytest.fixture

@@ -36,6 +36,20 @@ def test_readme_starts_with_two_setup_commands():
 def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "sed -n 2p" in ci and "README.md" in ci  # the second command, read from the README
+    # exactly as a user runs it: no profile or other test environment exported
+    assert "export HYPOTHESIS" not in ci and "unset HYPOTHESIS_PROFILE" in ci
+
+
+def test_the_default_hypothesis_profile_is_deterministic():
+    """What the README's command runs must not depend on a seed or a local database."""
+    import os
+
+    from hypothesis import settings
+
+    if "HYPOTHESIS_PROFILE" in os.environ:
+        pytest.skip("a profile was chosen explicitly")
+    default = settings.get_profile("default")
+    assert default.derandomize and default.database is None
 
 
 def test_cli_help_lists_demo(capsys):
