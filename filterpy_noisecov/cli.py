@@ -35,6 +35,18 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators refuse negative seeds)."""
+    message = f"expected an integer >= 0, got {text!r}"
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(message) from exc
+    if value < 0:
+        raise argparse.ArgumentTypeError(message)
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``noisecov``."""
     parser = argparse.ArgumentParser(
@@ -53,7 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
         "numbers and the Cramér-Rao bound.",
     )
     demo.add_argument("--runs", type=_positive_int, default=10_000, help="Monte Carlo runs (10000)")
-    demo.add_argument("--seed", type=int, default=2009, help="random seed (2009)")
+    demo.add_argument(
+        "--seed", type=_seed, default=2009, help="random seed, an integer >= 0 (2009)"
+    )
     demo.add_argument(
         "--json", metavar="FILE", help="write the results as JSON to FILE ('-' = stdout)"
     )
