@@ -29,6 +29,7 @@ import json
 import math
 import re
 import sys
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -409,7 +410,8 @@ def stabilising_gain(md: ModelDraw) -> np.ndarray | None:
     if F is None or H is None or G is None or n == 0 or p == 0:
         return None
     try:
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. scipy's LinAlgWarning: harness side
             P = scipy.linalg.solve_discrete_are(F.T, H.T, G @ G.T, np.eye(p))
             L = np.linalg.solve(H @ P @ H.T + np.eye(p), H @ P).T
             L = np.array([[float(f"{x:.6g}") for x in row] for row in L])

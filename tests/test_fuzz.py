@@ -546,8 +546,12 @@ def explain(case: fs.Case, outcome: Outcome) -> str:
 
 
 def has_signature(signature: str) -> Any:
+    """Predicate: the case shows ``signature`` and breaks in no way of its own (a reduced
+    snippet must not, e.g., end in a NameError after a needed line was dropped)."""
+
     def hits(case: fs.Case) -> bool:
-        return any(sig == signature for _, sig, _ in run_case(case).failures)
+        found = {sig for _, sig, _ in run_case(case).failures}
+        return signature in found and not any(" at <fuzz" in sig for sig in found - {signature})
 
     return hits
 
