@@ -19,7 +19,8 @@ and containers. Every choice shrinks towards the plain case (identity or small
 stable matrices, a 2-D float log of a few dozen samples, no options).
 
 ``python -m tests.fuzz_strategies merge OUT.json IN.json [IN.json ...]`` merges
-survey reports written by ``FUZZ_REPORT``.
+survey reports written by ``FUZZ_REPORT`` (counts summed, the smaller reproducer kept)
+into OUT.json and OUT.md and prints the summary table.
 """
 
 from __future__ import annotations
@@ -1280,13 +1281,14 @@ def _main(argv: Sequence[str]) -> int:
     for path in argv[2:]:
         with open(path, encoding="utf-8") as handle:
             reports.append(json.load(handle))
+    merged = merge_reports(reports)
     with open(argv[1], "w", encoding="utf-8") as handle:
-        json.dump(merge_reports(reports), handle, indent=2)
+        json.dump(merged, handle, indent=2)
+    markdown = (argv[1][:-5] if argv[1].endswith(".json") else argv[1]) + ".md"
+    with open(markdown, "w", encoding="utf-8") as handle:
+        handle.write(format_markdown(merged))
+    print(format_table(merged))
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(_main(sys.argv[1:]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1369,3 +1371,7 @@ def format_markdown(report: dict[str, Any]) -> str:
                 "",
             ]
     return "\n".join(out)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(_main(sys.argv[1:]))
