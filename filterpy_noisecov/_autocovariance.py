@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike
 from ._gain import check_filter_gain, closed_loop_matrix
 from ._linalg import FloatArray, SchurForm
 from ._model import LinearModel
-from ._validation import as_covariance, as_float_array, check_count
+from ._validation import as_covariance, as_float_array, check_count, data_scale
 from .exceptions import DataError, DimensionError
 
 
@@ -73,7 +73,8 @@ def sample_autocovariance(
         raise DataError(
             "innovations contain NaN or infinite values; missing samples are not supported yet."
         )
-    return lagged_products(kept, lags)
+    scale = data_scale(kept)  # exact power of two: products of data near 1e154 stay finite
+    return lagged_products(kept / scale, lags) * scale**2
 
 
 def lagged_products(e: FloatArray, n_lags: int) -> FloatArray:

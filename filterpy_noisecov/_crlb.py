@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._linalg import FloatArray, spectral_radius
-from ._model import LinearModel, NoiseStructure
+from ._model import LinearModel, NoiseStructure, resolve_noise_structure
 from ._validation import as_covariance, check_count
 from .exceptions import ModelError
 
@@ -78,9 +78,7 @@ def cramer_rao_bound(
     n_samples = check_count(n_samples, "n_samples")
     Q_arr = as_covariance(Q, "Q", model.n_noise)
     R_arr = as_covariance(R, "R", model.n_outputs)
-    resolved = (NoiseStructure() if structure is None else structure).resolve(
-        model.n_noise, model.n_outputs
-    )
+    resolved = resolve_noise_structure(structure, model.n_noise, model.n_outputs)
     n_freq = min(int(n_samples), MAX_FREQUENCIES)
     omega = 2.0 * np.pi * np.arange(n_freq) / n_freq
     shift = np.exp(1j * omega)[:, None, None] * np.eye(model.n_states) - model.F

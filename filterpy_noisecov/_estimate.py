@@ -143,7 +143,7 @@ def estimate(
         }.items()
         if value is not None
     }
-    if method not in _OPTIONS:
+    if not isinstance(method, str) or method not in _OPTIONS:
         raise ModelError(f"method must be one of {METHODS}, got {method!r}.")
     stray = sorted(set(given) - _OPTIONS[method])
     if stray:

@@ -49,6 +49,7 @@ __all__ = [
     "check_filter_gain",
     "closed_loop_matrix",
     "steady_state_gain",
+    "transient_left",
     "usable_filter",
 ]
 
@@ -233,6 +234,12 @@ def burn_in_for(
         else:
             low, low_power = middle, power
     return int(min(high, limit))
+
+
+def transient_left(closed_loop: FloatArray, steps: int) -> float:
+    """``||closed_loop^steps||_2``: the share of a start-up error left after ``steps``."""
+    power = np.linalg.matrix_power(np.asarray(closed_loop, dtype=np.float64), max(int(steps), 0))
+    return float(np.linalg.norm(power, 2)) if power.size else 0.0
 
 
 class UsableFilter(NamedTuple):

@@ -78,9 +78,12 @@ def min_eigenvalues(matrices: FloatArray) -> FloatArray:
         return np.zeros(sym.shape[:-2])
     if size == 1:
         return np.asarray(sym[..., 0, 0], dtype=np.float64)
-    if size == 2:
-        a, b, d = sym[..., 0, 0], sym[..., 0, 1], sym[..., 1, 1]
-        return np.asarray(0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b**2), dtype=np.float64)
+    if size == 2:  # scaled by the largest entry, so squares cannot overflow
+        top = np.abs(sym).max(axis=(-1, -2))
+        unit = np.where(top > 0, top, 1.0)
+        a, b, d = (sym[..., i, j] / unit for i, j in ((0, 0), (0, 1), (1, 1)))
+        smallest = 0.5 * (a + d) - np.hypot(0.5 * (a - d), b)
+        return np.asarray(smallest * unit, dtype=np.float64)
     return np.asarray(np.linalg.eigvalsh(sym)[..., 0], dtype=np.float64)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Union
 
 import numpy as np
@@ -89,8 +89,12 @@ class LinearModel:
         n = F_arr.shape[-1]
         if F_arr.shape[-2] != n:
             raise DimensionError(f"F has shape {F_arr.shape} but should be square (n, n).")
+        if n == 0:
+            raise DimensionError("F is 0 x 0: the model needs at least one state.")
         H_arr = _system_matrix(H, "H", (None, n))
         p = H_arr.shape[-2]
+        if p == 0:
+            raise DimensionError(f"H has shape {H_arr.shape}: the model needs at least one output.")
         G_arr = np.eye(n) if G is None else _system_matrix(G, "G", (n, None))
         if B is None:
             D_arr = np.zeros((p, 0)) if D is None else _system_matrix(D, "D", (p, None))
@@ -205,6 +209,15 @@ class LinearModel:
         """True when ``dt == 0`` (continuous time)."""
         return self.dt == 0.0
 
+    def require_noise_inputs(self, purpose: str) -> None:
+        """Raise :class:`ModelError` if ``G`` has no columns (there is no Q to estimate)."""
+        if self.n_noise == 0:
+            raise ModelError(
+                f"{purpose} needs at least one process-noise input, but G has 0 columns; a model "
+                "without process noise has Q = 0: give G a column and fix Q at zero "
+                "(NoiseStructure(Q=[[0.0]])) to estimate R alone."
+            )
+
     def require_discrete(self, purpose: str) -> None:
         """Raise :class:`ModelError` if the model is continuous-time."""
         if self.is_continuous:
@@ -221,11 +234,15 @@ class LinearModel:
         )
 
 
+#: Model matrices with entries beyond this are refused: their products leave float64.
+MAX_MODEL_ENTRY = 1e100
+
+
 def _system_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None]) -> FloatArray:
     """A constant ``(rows, cols)`` matrix or a time-varying ``(n_steps, rows, cols)`` stack."""
     arr = as_float_array(value, name)
     if arr.ndim != 3:
-        return as_matrix(arr, name, shape, allow_scalar=True)
+        return _in_range(as_matrix(arr, name, shape, allow_scalar=True), name)
     want = ", ".join("any" if s is None else str(s) for s in shape)
     if (
         any(w is not None and arr.shape[1 + i] != w for i, w in enumerate(shape))
@@ -237,6 +254,18 @@ def _system_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | N
         )
     if not np.all(np.isfinite(arr)):
         raise DimensionError(f"{name} contains NaN or infinite values.")
+    return _in_range(arr, name)
+
+
+def _in_range(arr: FloatArray, name: str) -> FloatArray:
+    """Refuse entries so large that Q, R or the state would leave float64."""
+    big = float(np.abs(arr).max(initial=0.0))
+    if big > MAX_MODEL_ENTRY:
+        raise ModelError(
+            f"{name} has an entry of size {big:.3g}, above {MAX_MODEL_ENTRY:.0e}: covariances in "
+            "these units leave the range of float64; rescale the model (e.g. change the units "
+            "of the states or outputs) so that its entries are moderate."
+        )
     return arr
 
 
@@ -349,6 +378,13 @@ class CovarianceStructure:
                 f"{symbol} structure must be symmetric (NaN pattern included); "
                 f"mirror each known entry of {symbol} across the diagonal."
             )
+        fixed = arr[~free]
+        if not np.all(np.isfinite(fixed)):
+            raise DimensionError(
+                f"{symbol} structure fixes an entry at {fixed[~np.isfinite(fixed)][0]}; known "
+                "entries must be finite numbers (NaN marks the free ones)."
+            )
+        _check_feasible(arr, free, symbol)
         basis_all, pairs = symmetric_basis(arr.shape[0])
         keep = [k for k, (i, j) in enumerate(pairs) if free[i, j]]
         basis = basis_all[keep]
@@ -374,7 +410,7 @@ class CovarianceStructure:
         if not np.allclose(arr, np.swapaxes(arr, 1, 2)):
             raise DimensionError(f"every {symbol} basis matrix must be symmetric.")
         size = arr.shape[1]
-        flat = arr.reshape(arr.shape[0], -1)
+        flat = arr.reshape(arr.shape[0], size * size)
         if arr.shape[0] and np.linalg.matrix_rank(flat) < arr.shape[0]:
             raise DimensionError(
                 f"the {arr.shape[0]} {symbol} basis matrices are linearly dependent; "
@@ -387,6 +423,38 @@ class CovarianceStructure:
         )
         names = tuple(f"{symbol}:basis[{i}]" for i in range(arr.shape[0]))
         return cls(readonly(arr), readonly(0.5 * (off + off.T)), names, "basis")
+
+
+def _check_feasible(arr: FloatArray, free: np.ndarray, symbol: str) -> None:
+    """Refuse known entries that no choice of the free ones can make a covariance.
+
+    Checked: known variances are >= 0; a known zero variance has known zero
+    covariances in its row; every 2 x 2 principal block that is fully known is
+    PSD; a fully known matrix is PSD.
+    """
+    size = arr.shape[0]
+    for i in range(size):
+        if not free[i, i] and arr[i, i] < 0:
+            raise DimensionError(
+                f"{symbol} structure fixes the variance {symbol}[{i},{i}] at {arr[i, i]:g}: a "
+                "variance cannot be negative, so no covariance has it; fix it at a value >= 0 "
+                "or leave it free (NaN)."
+            )
+    for i in range(size):
+        for j in range(i):
+            if free[i, i] or free[j, j] or free[i, j]:
+                continue
+            if arr[i, j] ** 2 > arr[i, i] * arr[j, j] * (1 + 1e-12):
+                raise DimensionError(
+                    f"{symbol} structure fixes {symbol}[{i},{j}] = {arr[i, j]:g} with variances "
+                    f"{arr[i, i]:g} and {arr[j, j]:g}: a correlation above 1, so no covariance has "
+                    "these entries; fix consistent values or leave some free (NaN)."
+                )
+    if not np.any(free) and size and np.linalg.eigvalsh(arr)[0] < -1e-12 * np.abs(arr).max():
+        raise DimensionError(
+            f"{symbol} structure fixes every entry, but the matrix is not positive semidefinite; "
+            "pass a covariance matrix."
+        )
 
 
 def resolve_structure(spec: StructureSpec, size: int, symbol: str) -> CovarianceStructure:
@@ -452,6 +520,20 @@ class NoiseStructure:
         )
 
 
+def resolve_noise_structure(
+    structure: NoiseStructure | None, n_noise: int, n_outputs: int
+) -> ResolvedStructure:
+    """The concrete parametrisation of an optional :class:`NoiseStructure` (default: full)."""
+    if structure is None:
+        structure = NoiseStructure()
+    if not isinstance(structure, NoiseStructure):
+        raise ModelError(
+            f"structure must be a NoiseStructure, got {structure!r}; e.g. "
+            "NoiseStructure(Q='diagonal') or NoiseStructure(Q='diagonal', R='diagonal')."
+        )
+    return structure.resolve(n_noise, n_outputs)
+
+
 @dataclass(frozen=True, eq=False)
 class ResolvedStructure:
     """Concrete parametrisation ``theta = [theta_Q; theta_R]`` of ``(Q, R)``."""
@@ -472,3 +554,13 @@ class ResolvedStructure:
         """Evaluate ``(Q(theta), R(theta))`` for ``theta`` of shape ``(..., k)``."""
         k_q = self.Q.n_parameters
         return self.Q.matrix(theta[..., :k_q]), self.R.matrix(theta[..., k_q:])
+
+    def scaled(self, factor: float) -> ResolvedStructure:
+        """The same parametrisation for data in units scaled so covariances are ``factor`` times
+        as large (the known offsets scale, the basis does not)."""
+        if factor == 1.0:
+            return self
+        return ResolvedStructure(
+            replace(self.Q, offset=readonly(self.Q.offset * factor)),
+            replace(self.R, offset=readonly(self.R.offset * factor)),
+        )

@@ -6,7 +6,8 @@ a full matrix is ``L L^T`` with ``L`` lower triangular, ``L_ii = exp(theta_ii / 
 and ``L_ij = theta_ij`` (log-Cholesky, scaled so that ``theta_ii`` is the log
 variance whenever the matrix is diagonal, as in the diagonal parametrisation);
 with fixed entries, free diagonal entries are ``exp(theta)`` and free
-off-diagonal entries linear.
+off-diagonal entries linear; with basis matrices that are all PSD (e.g. the
+one matrix of a scaled ``Q = c Q0``), the coefficients are ``exp(theta)``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from .exceptions import CovarianceError, ModelError
 
 Parametrisation = Literal["log", "linear"]
 
+#: Log coordinates start a singular guess from eigenvalues at least this share of the largest.
+START_FLOOR = 1e-6
+
 
 @dataclass(frozen=True, eq=False)
 class MatrixParametrisation:
@@ -34,11 +38,20 @@ class MatrixParametrisation:
     def __post_init__(self) -> None:
         if self.kind not in ("log", "linear"):
             raise ModelError(f"parametrisation must be 'log' or 'linear', got {self.kind!r}.")
-        if self.kind == "log" and self.structure.kind == "basis":
+        if self.kind == "log" and self.structure.kind == "basis" and not self._psd_basis():
             raise ModelError(
                 f"the log parametrisation needs a full, diagonal or known-entry structure of "
-                f"{self.symbol}; use parametrisation='linear' with basis matrices."
+                f"{self.symbol}, or basis matrices that are all positive semidefinite; use "
+                "parametrisation='linear' with these basis matrices."
             )
+
+    def _psd_basis(self) -> bool:
+        basis = self.structure.basis
+        return bool(
+            all(np.linalg.eigvalsh(b)[0] >= -1e-12 * np.abs(b).max() for b in basis)
+            and np.linalg.eigvalsh(self.structure.offset)[0]
+            >= -1e-12 * max(np.abs(self.structure.offset).max(), 1e-300)
+        )
 
     @property
     def n_parameters(self) -> int:
@@ -46,7 +59,9 @@ class MatrixParametrisation:
         return self.structure.n_parameters
 
     def _is_diag(self) -> np.ndarray:
-        """Which basis matrices are a single diagonal unit entry."""
+        """Which parameters are log coordinates (a single diagonal unit entry, or a PSD basis)."""
+        if self.structure.kind == "basis":
+            return np.full(self.n_parameters, self.kind == "log")
         basis = self.structure.basis
         off = basis - np.einsum("kii->ki", basis)[:, :, None] * np.eye(self.structure.size)
         return np.asarray(~np.any(off, axis=(1, 2)), dtype=bool)
@@ -97,26 +112,36 @@ class MatrixParametrisation:
         return M, scale[..., None, None] * basis
 
     def initial(self, matrix: FloatArray) -> FloatArray:
-        """Parameters whose matrix matches the guess ``matrix`` (in the structure)."""
+        """Parameters whose matrix matches the guess ``matrix`` (in the structure).
+
+        Log coordinates have no zero: a singular guess (e.g. the rank-1 Q of
+        ``Q_discrete_white_noise``) starts from its eigenvalues raised to
+        :data:`START_FLOOR` of the largest, a zero log-variance from that
+        fraction of the largest given one. An all-zero guess is refused.
+        """
         s = self.structure
         if self.kind == "linear":
             return s.parameters(matrix)
         diag = self._is_diag()
+        sym = 0.5 * (matrix + matrix.T)
+        top = float(np.abs(sym).max(initial=0.0))
+        if top == 0.0:
+            raise CovarianceError(
+                f"{self.symbol}0 is zero, which has no log-variance; give a positive guess (the "
+                "log parametrisation keeps the estimate positive)."
+            )
         if s.kind == "full":
-            try:
-                L = np.linalg.cholesky(0.5 * (matrix + matrix.T))
-            except np.linalg.LinAlgError as exc:
-                raise CovarianceError(
-                    f"{self.symbol}0 must be positive definite for the log-Cholesky "
-                    f"parametrisation of a full {self.symbol}."
-                ) from exc
+            w, v = np.linalg.eigh(sym)
+            L = np.linalg.cholesky((v * np.maximum(w, START_FLOOR * w.max())) @ v.T)
             index = self._lower_index()
             values = L[index[:, 0], index[:, 1]]
             return np.where(diag, 2.0 * np.log(np.where(diag, values, 1.0)), values)
-        linear = s.parameters(matrix)
-        if np.any(linear[diag] <= 0):
+        linear = s.parameters(sym)
+        if np.any(diag) and np.any(linear[diag] < 0):
             raise CovarianceError(
-                f"the log parametrisation needs positive diagonal entries of {self.symbol}0, "
-                f"got {linear[diag]}."
+                f"the log parametrisation needs positive variances in {self.symbol}0, got "
+                f"{linear[diag]}."
             )
-        return np.where(diag, np.log(np.where(diag, linear, 1.0)), linear)
+        floor = START_FLOOR * max(float(linear[diag].max(initial=0.0)), top)
+        positive = np.maximum(np.where(diag, linear, 1.0), floor)
+        return np.where(diag, np.log(positive), linear)

@@ -8,10 +8,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._innovations import as_initial_state, as_inputs
-from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply
+from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply, spectral_radius
 from ._model import LinearModel
 from ._validation import as_covariance, check_count
-from .exceptions import DimensionError
+from .exceptions import DimensionError, ModelError
 
 
 @overload
@@ -127,19 +127,34 @@ def simulate(
         generator.standard_normal((*lead, n_samples, model.n_noise)), psd_factor(Q_arr).T
     )
     v = right_multiply(generator.standard_normal((*lead, n_samples, p)), psd_factor(R_arr).T)
-    if model.is_time_varying:
-        states, z = _simulate_time_varying(model, w, v, u, start)
-    else:
-        drive = right_multiply(w, model.G.T)
-        if model.n_inputs:
-            drive = drive + right_multiply(u, model.B.T)
-        states = SchurForm(model.F).recursion(drive, start)
-        z = right_multiply(states, model.H.T) + v
-        if model.n_inputs:
-            z = z + right_multiply(u, model.D.T)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked just below
+        if model.is_time_varying:
+            states, z = _simulate_time_varying(model, w, v, u, start)
+        else:
+            drive = right_multiply(w, model.G.T)
+            if model.n_inputs:
+                drive = drive + right_multiply(u, model.B.T)
+            states = SchurForm(model.F).recursion(drive, start)
+            z = right_multiply(states, model.H.T) + v
+            if model.n_inputs:
+                z = z + right_multiply(u, model.D.T)
+    _check_finite_run(model, z, states)
     if return_states:
         return z, states
     return z
+
+
+def _check_finite_run(model: LinearModel, z: FloatArray, states: FloatArray) -> None:
+    """Refuse a simulation that grew past float64 (an unstable F run for too long)."""
+    bad = ~(np.isfinite(z).all(axis=-1) & np.isfinite(states).all(axis=-1))
+    if np.any(bad):
+        first = int(np.argwhere(bad.reshape(-1, bad.shape[-1]))[:, 1].min())
+        rho = spectral_radius(model.F) if not model.is_time_varying else float("nan")
+        raise ModelError(
+            f"the simulation overflowed float64 at sample {first} (spectral radius of F "
+            f"{rho:.4g}): an unstable model grows without bound; simulate fewer samples "
+            f"(at most {max(first - 1, 1)}) or a stable model."
+        )
 
 
 def _simulate_time_varying(

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .exceptions import CovarianceError, DataError, DimensionError
+from .exceptions import CovarianceError, DataError, DimensionError, ModelError
 
 FloatArray = NDArray[np.float64]
 
@@ -21,17 +21,69 @@ SYMMETRY_RTOL = 1e-9
 
 
 def as_float_array(value: ArrayLike, name: str) -> FloatArray:
-    """Copy ``value`` into a float64 array, refusing non-numeric input."""
+    """Copy ``value`` into a float64 array, refusing anything that is not real numbers.
+
+    Refused with a message naming ``name``: None, text, mappings, ragged
+    nesting, booleans, complex numbers (never silently made real), objects such
+    as None inside a list, and numpy masked arrays with masked entries (missing
+    samples are not supported yet; an unmasked masked array is used as is).
+    """
     if value is None:
         raise DimensionError(f"{name} is None; expected a numeric array.")
+    if isinstance(value, (str, bytes, dict, set, frozenset)):
+        raise DimensionError(
+            f"{name} is a {type(value).__name__} ({_short(value)}); expected a numeric array "
+            "(numbers, or nested lists of numbers)."
+        )
+    if isinstance(value, np.ma.MaskedArray):
+        mask = np.ma.getmaskarray(value)
+        if np.any(mask):
+            first = tuple(int(i) for i in np.argwhere(mask)[0])
+            raise DataError(
+                f"{name} is a masked array with {int(mask.sum())} masked entries (first at index "
+                f"{first}); masked (missing) samples are not supported yet: estimate on an "
+                "unmasked stretch of the log."
+            )
+        value = np.ma.getdata(value)
     try:
-        array = np.array(value, dtype=np.float64, copy=True)
+        raw = np.asarray(value)
     except (TypeError, ValueError) as exc:
         raise DimensionError(
-            f"{name} could not be converted to a float array ({exc}); "
-            "pass a numeric array (missing values such as None are not supported)."
+            f"{name} could not be read as an array ({exc}); pass a numeric array with the same "
+            "length in every row."
         ) from exc
+    kind = raw.dtype.kind
+    if kind == "c":
+        raise DataError(
+            f"{name} holds complex numbers ({raw.dtype}); expected real numbers: take the real "
+            "part yourself if that is what you mean."
+        )
+    if kind == "b":
+        raise DimensionError(f"{name} is a boolean array; expected real numbers.")
+    if kind in "USMm":
+        raise DimensionError(f"{name} holds {raw.dtype} values; expected real numbers.")
+    try:
+        array = np.array(raw, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(
+            f"{name} could not be converted to a float array ({exc}); pass a numeric array "
+            "(missing values such as None are not supported yet)."
+        ) from exc
+    if kind == "O" and np.any(np.isnan(array)) and _holds_none(raw):
+        raise DataError(
+            f"{name} contains None (a missing value); missing samples are not supported yet: "
+            "estimate on a gap-free stretch of the log."
+        )
     return array
+
+
+def _holds_none(raw: np.ndarray) -> bool:
+    return any(item is None for item in raw.ravel())
+
+
+def _short(value: object, limit: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _shape_text(shape: Sequence[int | None]) -> str:
@@ -129,12 +181,19 @@ def as_time_series(
     array = as_float_array(value, name)
     if array.ndim == 1 and n_channels == 1:
         array = array[:, None]
+    columns = n_channels > 1 or isinstance(value, (list, tuple))
+    if array.ndim == 3 and array.shape[-2:] == (n_channels, 1) and columns:
+        array = array[:, :, 0]  # a filterpy-style log: a list of (p, 1) columns
     if array.ndim not in (2, 3) or array.shape[-1] != n_channels:
         raise DimensionError(
             f"{name} has shape {array.shape} but should be (n_samples, {n_channels}) or "
             f"(n_runs, n_samples, {n_channels}) with {n_channels} = {channel_name}; "
             "data are time-first (transpose a (signals, time) array)."
         )
+    if array.ndim == 3 and array.shape[0] == 0:
+        raise DataError(f"{name} holds a batch of 0 runs; pass at least one log.")
+    if array.shape[-2] == 0:
+        raise DataError(f"{name} holds 0 samples; pass a log.")
     if not np.all(np.isfinite(array)):
         flat_time = np.nonzero(~np.all(np.isfinite(array), axis=-1).reshape(-1, array.shape[-2]))
         first = int(flat_time[1].min())
@@ -144,6 +203,64 @@ def as_time_series(
             "estimate on a gap-free stretch of the log."
         )
     return array
+
+
+def check_informative(z: FloatArray, name: str) -> None:
+    """Refuse a measurement channel that never changes within a log (a dead sensor).
+
+    A constant channel carries no noise to estimate: its estimate would be
+    zero noise, and a filter built on it would trust a dead sensor fully.
+    """
+    lead = z.reshape(-1, z.shape[-2], z.shape[-1])
+    constant = np.all(lead == lead[:, :1], axis=1)  # (runs, channels)
+    if np.any(constant):
+        run, channel = (int(i) for i in np.argwhere(constant)[0])
+        where = f" in run {run}" if z.ndim == 3 else ""
+        raise DataError(
+            f"output {channel} of {name} is constant ({lead[run, 0, channel]:g}) over all "
+            f"{z.shape[-2]} samples{where}: a dead or saturated sensor carries no noise to "
+            "estimate; drop that output (its row of H) or use a log where it works."
+        )
+
+
+#: Data whose RMS lies inside [1 / DATA_RANGE, DATA_RANGE] are used as they are.
+DATA_RANGE = 2.0**160
+#: Outside [MIN_RMS, MAX_RMS] the covariances of the data (its square) leave float64.
+MIN_RMS, MAX_RMS = 1e-150, 1e150
+
+
+def data_scale(z: FloatArray) -> float:
+    """A power of two near the RMS of ``z`` when squares of the data would leave float64.
+
+    The estimators divide the data by it and multiply the covariances back by
+    its square: exact in floating point (a power of two), so results do not
+    change, and autocovariances of data near 1e154 or 1e-154 no longer
+    overflow or underflow. 1.0 for data in the normal range.
+    """
+    top = float(np.max(np.abs(z), initial=0.0))
+    if top == 0.0:
+        return 1.0
+    rms = top * float(np.sqrt(np.mean((z / top) ** 2)))
+    if 1.0 / DATA_RANGE <= rms <= DATA_RANGE:
+        return 1.0
+    if not MIN_RMS <= rms <= MAX_RMS:
+        raise DataError(
+            f"the data's RMS is {rms:.3g}: covariances in these units (its square, {rms:.1g}^2) "
+            "are beyond float64; rescale the data (e.g. multiply by a power of ten) and the "
+            "estimates back by its square."
+        )
+    return float(2.0 ** np.round(np.log2(rms)))
+
+
+def check_model(model: object) -> None:
+    """Refuse anything that is not a :class:`~filterpy_noisecov.LinearModel`."""
+    from ._model import LinearModel
+
+    if not isinstance(model, LinearModel):
+        raise ModelError(
+            f"model must be a LinearModel, got {type(model).__name__} ({_short(model)}); build "
+            "one with LinearModel(F, H, G=..., B=..., D=...)."
+        )
 
 
 def check_count(value: object, name: str, *, minimum: int = 1, hint: str = "") -> int:

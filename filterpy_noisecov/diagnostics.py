@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike
 from ._autocovariance import lagged_products
 from ._linalg import FloatArray
 from ._result import _jsonable
-from ._validation import as_covariance, as_float_array, check_count
+from ._validation import as_covariance, as_float_array, check_count, data_scale
 from .exceptions import DataError, DimensionError
 
 __all__ = ["WhitenessReport", "plot_autocorrelation", "whiteness"]
@@ -157,7 +157,16 @@ def whiteness(
         )
     if not np.all(np.isfinite(e)):
         raise DataError("innovations contain NaN or infinite values.")
-    C = lagged_products(e, lags + 1)
+    unit = data_scale(e)  # a power of two: products of data near 1e154 stay finite
+    C = lagged_products(e / unit, lags + 1)
+    variances = np.diag(C[0])
+    if np.any(variances <= 1e-300) or np.linalg.cond(C[0]) > 1e15:
+        flat = int(np.argmin(variances))
+        raise DataError(
+            f"the innovations are degenerate (output {flat} has variance {variances[flat]:.3g} "
+            "relative to the others, or the outputs are linearly dependent): whiteness is not "
+            "defined for a channel without noise."
+        )
     C0_inv = np.linalg.inv(C[0])
     scale = np.sqrt(np.diag(C[0]))
     rho = C[1:] / np.outer(scale, scale)
@@ -168,7 +177,9 @@ def whiteness(
     nis_mean = nis_interval = None
     if innovation_covariance is not None:
         S = as_covariance(innovation_covariance, "innovation_covariance", p, positive_definite=True)
-        nis_mean = float(np.einsum("ka,ab,kb->k", e, np.linalg.inv(S), e).mean())
+        nis_mean = float(
+            np.einsum("ka,ab,kb->k", e / unit, np.linalg.inv(S / unit**2), e / unit).mean()
+        )
         lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], n * p) / n
         nis_interval = (float(lo), float(hi))
     return WhitenessReport(

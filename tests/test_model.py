@@ -54,7 +54,7 @@ def test_model_defaults():
             r"H has shape \(5, 1, 3\) but should be",
         ),
         ({"F": [[np.nan]], "H": [[1.0]]}, "F contains 1 NaN"),
-        ({"F": [["a"]], "H": [[1.0]]}, "F could not be converted"),
+        ({"F": [["a"]], "H": [[1.0]]}, "F holds <U1 values; expected real numbers"),
     ],
 )
 def test_model_shape_errors(kwargs, message):

@@ -345,7 +345,7 @@ def test_finite_runaways_are_divergence():
             "joint prior .* is not positive semidefinite",
         ),
         (
-            {"structure": NoiseStructure(Q=np.ones((1, 1, 1)))},
+            {"structure": NoiseStructure(Q=-np.ones((1, 1, 1)))},
             ModelError,
             "log parametrisation needs",
         ),

@@ -242,8 +242,9 @@ def test_a_short_log_warns_with_the_figures_and_a_too_short_one_is_refused():
     z = simulate(model, 1400.0, 15000.0, 8, x0=[1100.0], rng=3)
     with expect_warnings(ShortLogWarning, BoundaryWarning) as caught:  # Q = 0 +- 2e4
         estimate(model, z, Q0=1.0, R0=1.0, x0=[1100.0])
-    short = [str(w.message) for w in caught if w.category is ShortLogWarning]
-    assert re.search(r"the standard error of R\[0,0\] is \d+ % of its size", short[0])
+    short = " ".join(str(w.message) for w in caught if w.category is ShortLogWarning)
+    assert re.search(r"the standard error of R\[0,0\] is \d+ % of its size", short)
+    assert "the default burn-in (0 samples, 10 % of the log) leaves 100 %" in short
     with pytest.raises(DataError, match=r"needs at least 4"):
         estimate(model, z[:3], Q0=1.0, R0=1.0, burn_in=0)
     with pytest.raises(DataError, match=r"3-OM needs at least as many scalar measurements"):

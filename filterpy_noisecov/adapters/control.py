@@ -89,6 +89,11 @@ def _resolve_indices(sys: Any, spec: InputSpec) -> tuple[int, ...]:
     out = []
     labels = list(sys.input_labels)
     for item in spec:
+        if not isinstance(item, (str, int, np.integer)) or isinstance(item, bool):
+            raise DimensionError(
+                f"disturbance_inputs lists {item!r}; each entry must be an input index (int) or "
+                f"label (str) of the system, whose inputs are {labels}."
+            )
         if isinstance(item, str):
             if item not in labels:
                 raise DimensionError(

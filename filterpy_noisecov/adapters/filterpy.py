@@ -89,6 +89,20 @@ class FilterModel(NamedTuple):
     q_scale_basis: bool
 
 
+def _dims(kf: Any) -> tuple[int, int]:
+    """``(dim_x, dim_z)`` of a filter, refusing anything but positive integers."""
+    dims = []
+    for name in ("dim_x", "dim_z"):
+        value = getattr(kf, name, getattr(kf, f"_{name}", None))
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise DimensionError(
+                f"kf.{name} is {value!r}; expected a positive integer (a filterpy KalmanFilter "
+                "sets it on construction)."
+            )
+        dims.append(int(value))
+    return dims[0], dims[1]
+
+
 def _matrix_attr(kf: Any, name: str, shape: tuple[int, int]) -> FloatArray:
     value = getattr(kf, name, None)
     if value is None:
@@ -143,7 +157,7 @@ def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full")
             f"kf.alpha = {alpha} (a fading-memory filter) changes the model the noise covariances "
             "describe; set kf.alpha = 1 to tune Q and R."
         )
-    dim_x, dim_z = int(kf.dim_x), int(kf.dim_z)
+    dim_x, dim_z = _dims(kf)
     F = _matrix_attr(kf, "F", (dim_x, dim_x))
     H = _matrix_attr(kf, "H", (dim_z, dim_x))
     Q = _matrix_attr(kf, "Q", (dim_x, dim_x))
@@ -226,7 +240,7 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
     A filterpy ``Saver`` is filled by running the filter, which leaves ``kf.x``
     at the *last* state; the start of the log is the Saver's first prior.
     """
-    dim_x = int(kf.dim_x)
+    dim_x = _dims(kf)[0]
     if not _is_saver(zs):
         return (
             np.asarray(kf.x, dtype=np.float64).reshape(-1),
@@ -441,7 +455,7 @@ def apply_tuning(kf: Any, report: TuningReport) -> None:
     >>> kf.Q.shape, kf.Q.dtype, bool(kf.Q[0, 0] < 0.7)
     ((1, 1), dtype('float64'), True)
     """
-    dim_x, dim_z = int(kf.dim_x), int(kf.dim_z)
+    dim_x, dim_z = _dims(kf)
     if report.Q.shape != (dim_x, dim_x) or report.R.shape != (dim_z, dim_z):
         raise DimensionError(
             f"the report is for Q {report.Q.shape} and R {report.R.shape} but the filter has "

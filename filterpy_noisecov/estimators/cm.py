@@ -23,7 +23,13 @@ import scipy.linalg
 from numpy.typing import ArrayLike
 
 from .._autocovariance import AutocovarianceMap, check_lags
-from .._gain import burn_in_for, check_filter_gain, closed_loop_matrix, usable_filter
+from .._gain import (
+    burn_in_for,
+    check_filter_gain,
+    closed_loop_matrix,
+    transient_left,
+    usable_filter,
+)
 from .._identifiability import (
     Candidate,
     Vocabulary,
@@ -35,7 +41,7 @@ from .._identifiability import (
 )
 from .._innovations import as_initial_state, as_inputs, streamed_autocovariance
 from .._linalg import FloatArray, min_eigenvalues, project_psd
-from .._model import LinearModel, NoiseStructure, ResolvedStructure
+from .._model import LinearModel, NoiseStructure, ResolvedStructure, resolve_noise_structure
 from .._psd_lstsq import psd_constrained_lstsq
 from .._result import CMEstimate, IdentifiabilityReport
 from .._uncertainty import (
@@ -49,7 +55,15 @@ from .._uncertainty import (
     warn_boundary,
     warn_short_log,
 )
-from .._validation import as_covariance, as_float_array, as_time_series, check_count
+from .._validation import (
+    as_covariance,
+    as_float_array,
+    as_time_series,
+    check_count,
+    check_informative,
+    check_model,
+    data_scale,
+)
 from .._warnings import collected, reissue, warn
 from ..exceptions import (
     ConvergenceWarning,
@@ -59,6 +73,7 @@ from ..exceptions import (
     IndefiniteEstimateWarning,
     ModelError,
     NoiseCovError,
+    ShortLogWarning,
 )
 
 #: Most estimation passes of a refined CM.
@@ -272,7 +287,9 @@ def resolve_gain(
     return check_filter_gain(model, usable.gain.filter_gain), "steady-state gain of Q0, R0", notes
 
 
-def _check_rank_rtol(rank_rtol: float) -> float:
+def _check_rank_rtol(rank_rtol: object) -> float:
+    if isinstance(rank_rtol, bool) or not isinstance(rank_rtol, (int, float, np.floating)):
+        raise ModelError(f"rank_rtol must be a number in (0, 1), got {rank_rtol!r}.")
     value = float(rank_rtol)
     if not 0.0 < value < 1.0:
         raise ModelError(f"rank_rtol must be in (0, 1), got {rank_rtol!r}.")
@@ -383,13 +400,20 @@ def estimate_cm(
     >>> np.round([est.Q[0, 0], est.R[0, 0]], 1)
     array([0.5, 1. ])
     """
+    check_model(model)
     model.require_discrete("the correlation method")
     model.require_time_invariant("the correlation method")
+    model.require_noise_inputs("the correlation method")
     z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
     n_samples = z.shape[-2]
     start_gain, gain_source, notes = resolve_gain(model, filter_gain, Q0, R0, n_samples)
+    check_informative(z, "measurements")
     u = as_inputs(model, inputs, z)
     start = as_initial_state(model, x0, z.shape[:-2])
+    _check_start(model, z, u, start)
+    scale = data_scale(z)
+    if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
+        z, u, start = z / scale, u / scale, start / scale
     lags = default_n_lags(model) if n_lags is None else check_lags(n_lags)
     fixed_burn = None if burn_in is None else check_count(burn_in, "burn_in", minimum=0)
     _check_constraint(constraint)
@@ -400,6 +424,8 @@ def estimate_cm(
     def one_pass(L: FloatArray, source: str) -> CMEstimate:
         closed = closed_loop_matrix(model, L)
         burn = burn_in_for(closed, n_samples) if fixed_burn is None else fixed_burn
+        if fixed_burn is None:
+            _warn_capped_burn_in(closed, burn)
         n_used = n_samples - burn
         if n_used < 2 * lags:
             raise DataError(
@@ -423,7 +449,9 @@ def estimate_cm(
             "max_iterations": max_iterations,
             "tolerance": tolerance,
         }
-        return solve_cm(design, C_hat, constraint, options, n_samples=n_samples, burn_in=burn)
+        return solve_cm(
+            design, C_hat, constraint, options, n_samples=n_samples, burn_in=burn, scale2=scale**2
+        )
 
     if not refining:
         est = one_pass(start_gain, gain_source)
@@ -434,7 +462,7 @@ def estimate_cm(
             )
         return replace(est, notes=est.notes + notes)
     start_covariances = None
-    if filter_gain is None:
+    if Q0 is not None and R0 is not None:  # resolve_gain has checked them
         start_covariances = (
             as_covariance(Q0, "Q0", model.n_noise),
             as_covariance(R0, "R0", model.n_outputs),
@@ -449,6 +477,42 @@ def estimate_cm(
         tolerance,
         start_covariances,
     )
+
+
+#: A first innovation this many times the data's RMS means x0 does not describe the log.
+MAX_START_ERROR = 1e10
+
+
+def _check_start(model: LinearModel, z: FloatArray, u: FloatArray, start: FloatArray) -> None:
+    """Refuse an x0 so far from the data that its start-up transient would swamp the log."""
+    first = z[..., 0, :] - start @ model.H.T - u[..., 0, :] @ model.D.T
+    top = float(np.max(np.abs(z), initial=0.0))
+    with np.errstate(over="ignore", invalid="ignore"):
+        rms = top * float(np.sqrt(np.mean((z / top) ** 2))) if top > 0 else 0.0
+        worst = float(np.max(np.abs(first), initial=0.0))
+    if not np.isfinite(worst) or worst > MAX_START_ERROR * max(rms, np.finfo(float).tiny):
+        raise DataError(
+            f"x0 puts the first innovation at {worst:.3g}, more than {MAX_START_ERROR:.0e} times "
+            f"the measurements' RMS ({rms:.3g}): the filter's start-up transient would swamp "
+            "the estimate; give x0 near the state of the first measurement (default: zeros)."
+        )
+
+
+#: A default burn-in that leaves more than this share of the start-up transient warns.
+BURN_IN_WARN = 0.1
+
+
+def _warn_capped_burn_in(closed: FloatArray, burn: int) -> None:
+    """ShortLogWarning when the capped default burn-in leaves much of the start-up transient."""
+    left = transient_left(closed, burn)
+    if left > BURN_IN_WARN:
+        warn(
+            f"the log is short for this filter's start-up: the default burn-in ({burn} samples, "
+            f"10 % of the log) leaves {100 * left:.0f} % of the initial error "
+            f"(||Fbar^{burn}|| = {left:.2g}); the estimate may be biased by x0: give x0 near the "
+            "first state, a faster filter gain, or a longer log (burn_in=... to override).",
+            ShortLogWarning,
+        )
 
 
 def _refined(
@@ -591,6 +655,7 @@ def estimate_cm_from_autocovariance(
     >>> round(float(est.Q[0, 0]), 12), round(float(est.R[0, 0]), 12)
     (0.5, 1.0)
     """
+    check_model(model)
     model.require_discrete("the correlation method")
     model.require_time_invariant("the correlation method")
     L = check_filter_gain(model, filter_gain)
@@ -625,9 +690,7 @@ def _design_or_raise(
     structure: NoiseStructure | None,
     rank_rtol: float,
 ) -> CMDesign:
-    resolved = (NoiseStructure() if structure is None else structure).resolve(
-        model.n_noise, model.n_outputs
-    )
+    resolved = resolve_noise_structure(structure, model.n_noise, model.n_outputs)
     if resolved.n_parameters == 0:
         raise ModelError("the structure has no free parameters: every entry of Q and R is fixed.")
     rtol = _check_rank_rtol(rank_rtol)
@@ -664,11 +727,22 @@ def solve_cm(
     *,
     n_samples: int,
     burn_in: int,
+    scale2: float = 1.0,
 ) -> CMEstimate:
-    """Solve the (constrained) least squares for one or many autocovariance stacks."""
+    """Solve the (constrained) least squares for one or many autocovariance stacks.
+
+    ``autocovariance`` may be in scaled units (data divided by ``sqrt(scale2)``,
+    a power of two): the problem is solved there and the results multiplied
+    back, so solvers never see numbers near the ends of float64. Large or tiny
+    given autocovariances are scaled the same way.
+    """
     _check_constraint(constraint)
     single = autocovariance.ndim == 3
     C = autocovariance[None] if single else autocovariance
+    extra = data_scale(np.sqrt(np.abs(C)))  # given autocovariances near the ends of float64
+    if extra != 1.0:
+        C, scale2 = C / extra**2, scale2 * extra**2
+    original, design = design, _scaled_design(design, 1.0 / scale2)
     n_runs = C.shape[0]
     rhs = (C - design.offset).reshape(n_runs, -1)
     A = design.matrix
@@ -711,42 +785,64 @@ def solve_cm(
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
     zero_counts = _boundary_counts(structure, Q, R, se) * active[:, None]
     on_boundary = np.any(zero_counts > 0, axis=1)
-    warn_boundary(on_boundary, zero_counts, _se_text(structure, se, on_boundary))
+    warn_boundary(on_boundary, zero_counts, _se_text(structure, se * scale2, on_boundary))
     boundary_params = _boundary_parameters(structure, theta, on_boundary)
     relative = relative_standard_errors(structure, theta, se)
     warn_short_log(structure.names, relative, boundary_params, n_used)
 
-    def pick(array: np.ndarray[Any, np.dtype[Any]]) -> np.ndarray[Any, np.dtype[Any]]:
-        return array[0] if single else array
+    def pick(
+        array: np.ndarray[Any, np.dtype[Any]], power: int = 0
+    ) -> np.ndarray[Any, np.dtype[Any]]:
+        """One run (or all) in the caller's units: ``power`` factors of scale2."""
+        out = array
+        for _ in range(power):
+            out = out * scale2
+        return out[0] if single else out
+
+    with np.errstate(over="ignore"):
+        overflow = not np.all(np.isfinite(covariance * scale2 * scale2))
+    if overflow and np.all(np.isfinite(covariance)):  # parameter variances beyond float64
+        covariance = np.full_like(covariance, np.nan)
+        notes += (
+            "standard errors are not available: the parameter covariance at this scale of the "
+            "data is beyond float64 (rescale the data's units)",
+        )
 
     return CMEstimate(
-        Q=pick(Q),
-        R=pick(R),
+        Q=pick(Q, 1),
+        R=pick(R, 1),
         method="cm",
         variant=str(options.get("gain", "given filter gain")),
         options=options,
         parameter_names=structure.names,
-        theta=pick(theta),
+        theta=pick(theta, 1),
         n_samples=n_samples,
         entry_names=structure.names,
-        entries=pick(theta),
-        parameter_covariance=pick(covariance),
+        entries=pick(theta, 1),
+        parameter_covariance=pick(covariance, 2),
         on_boundary=pick(on_boundary),
         notes=notes,
-        Q_unconstrained=pick(Q_u),
-        R_unconstrained=pick(R_u),
-        min_eigenvalues=pick(mins),
+        Q_unconstrained=pick(Q_u, 1),
+        R_unconstrained=pick(R_u, 1),
+        min_eigenvalues=pick(mins, 1),
         constraint_active=pick(active),
         converged=pick(converged),
         n_used=n_used,
         burn_in=burn_in,
         n_lags=design.n_lags,
         filter_gain=design.filter_gain,
-        sample_autocovariance=pick(C),
-        fitted_autocovariance=pick(fitted),
+        sample_autocovariance=pick(C, 1),
+        fitted_autocovariance=pick(fitted, 1),
         identifiability=design.identifiability,
-        structure=design.structure,
+        structure=original.structure,
     )
+
+
+def _scaled_design(design: CMDesign, factor: float) -> CMDesign:
+    """The design for covariances ``factor`` times as large (known offsets scale)."""
+    if factor == 1.0:
+        return design
+    return replace(design, offset=design.offset * factor, structure=design.structure.scaled(factor))
 
 
 def _parameter_covariance(

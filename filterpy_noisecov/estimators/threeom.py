@@ -49,13 +49,21 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .._gain import usable_filter
 from .._innovations import as_initial_state, as_inputs
 from .._linalg import FloatArray, inverse_and_logdet, min_eigenvalues, project_psd
-from .._model import LinearModel, NoiseStructure, ResolvedStructure
+from .._model import LinearModel, NoiseStructure, ResolvedStructure, resolve_noise_structure
 from .._parametrisation import MatrixParametrisation, Parametrisation
 from .._result import ThreeOMEstimate, Trajectory
 from .._uncertainty import boundary_mask, relative_standard_errors, warn_short_log
-from .._validation import as_covariance, as_matrix, as_time_series
+from .._validation import (
+    as_covariance,
+    as_matrix,
+    as_time_series,
+    check_informative,
+    check_model,
+    data_scale,
+)
 from .._warnings import warn
 from ..exceptions import (
     CovarianceError,
@@ -63,6 +71,7 @@ from ..exceptions import (
     DivergenceError,
     DivergenceWarning,
     ModelError,
+    NoiseCovError,
     ShortLogWarning,
 )
 
@@ -461,9 +470,7 @@ def _run(
 def _parametrisations(
     model: LinearModel, structure: NoiseStructure | None, kind: Parametrisation
 ) -> tuple[MatrixParametrisation, MatrixParametrisation]:
-    resolved = (NoiseStructure() if structure is None else structure).resolve(
-        model.n_noise, model.n_outputs
-    )
+    resolved = resolve_noise_structure(structure, model.n_noise, model.n_outputs)
     return (
         MatrixParametrisation(resolved.Q, kind, "Q"),
         MatrixParametrisation(resolved.R, kind, "R"),
@@ -622,10 +629,14 @@ def estimate_threeom(
     >>> est.Q.shape, bool(abs(est.Q.mean() - 0.57) < 0.05), bool(abs(est.R.mean() - 1.0) < 0.05)
     ((500, 1, 1), True, True)
     """
+    check_model(model)
     model.require_discrete("the 3-OM estimator")
-    if variant not in VARIANTS:
+    model.require_noise_inputs("the 3-OM estimator")
+    if not isinstance(variant, str) or variant not in VARIANTS:
         raise ModelError(f"variant must be one of {tuple(VARIANTS)}, got {variant!r}.")
     z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
+    check_informative(z, "measurements")
+    data_scale(z)  # refuses data whose covariances leave float64
     if model.n_steps is not None and z.shape[-2] > model.n_steps:
         raise ModelError(
             f"measurements have {z.shape[-2]} samples but the time-varying model only "
@@ -638,6 +649,7 @@ def estimate_threeom(
     param_Q, param_R = _parametrisations(model, structure, parametrisation)
     Q0_arr = as_covariance(Q0, "Q0", model.n_noise)
     R0_arr = as_covariance(R0, "R0", model.n_outputs, positive_definite=True)
+    _require_identifiable(model, param_Q, param_R, Q0_arr, R0_arr)
     theta0 = np.concatenate([param_Q.initial(Q0_arr), param_R.initial(R0_arr)])
     k = theta0.size
     if k == 0:
@@ -704,6 +716,34 @@ def estimate_threeom(
         "time_varying": model.is_time_varying,
     }
     return _result(problem, out, diverged, single, variant, options)
+
+
+def _require_identifiable(
+    model: LinearModel,
+    param_Q: MatrixParametrisation,
+    param_R: MatrixParametrisation,
+    Q0: FloatArray,
+    R0: FloatArray,
+) -> None:
+    """The rank test of the correlation method, for a time-invariant model.
+
+    Whether the data can tell the parameters apart is a property of the
+    model, not of the estimator: 3-OM on an unidentifiable structure would
+    return its prior in the invisible directions (or diverge) instead of saying so.
+    """
+    from .cm import DEFAULT_RANK_RTOL, cm_design, default_n_lags, unidentifiable_error
+
+    if model.is_time_varying:
+        return
+    structure = ResolvedStructure(param_Q.structure, param_R.structure)
+    try:
+        gain = usable_filter(model, Q0, R0, n_samples=10**9).gain.filter_gain
+    except NoiseCovError:
+        return  # no stabilising gain to test with (an undetectable unstable mode)
+    lags = default_n_lags(model)
+    report = cm_design(model, gain, lags, structure).identifiability
+    if not report.identifiable:
+        raise unidentifiable_error(model, gain, lags, structure, report, DEFAULT_RANK_RTOL)
 
 
 def _prior_advice(problem: _Problem, x0: FloatArray, P0: FloatArray, R0: FloatArray) -> str:
