@@ -212,6 +212,8 @@ def check_informative(z: FloatArray, name: str) -> None:
     zero noise, and a filter built on it would trust a dead sensor fully.
     """
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
+    if lead.shape[1] < 2:
+        return  # one sample: too short, which the estimators say in their own terms
     constant = np.all(lead == lead[:, :1], axis=1)  # (runs, channels)
     if np.any(constant):
         run, channel = (int(i) for i in np.argwhere(constant)[0])
