@@ -26,6 +26,7 @@ Both adjustments are reported, never hidden.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -141,21 +142,30 @@ def _dare_gain(model: LinearModel, Q: FloatArray, R: FloatArray) -> SteadyStateG
         "(a mode with no process noise is never corrected)"
     )
     try:
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            # an ill-conditioned pencil makes scipy warn (LinAlgWarning) and return garbage:
+            # treated as no stabilising solution, checked below
+            warnings.simplefilter("error", scipy.linalg.LinAlgWarning)
             P = scipy.linalg.solve_discrete_are(F.T, H.T, G @ Q @ G.T, R)
-    except (np.linalg.LinAlgError, ValueError) as exc:
+    except (np.linalg.LinAlgError, ValueError, scipy.linalg.LinAlgWarning) as exc:
         raise ModelError(
             f"no stabilising steady-state Kalman gain exists for these Q and R ({exc}); {advice}."
         ) from exc
-    P = 0.5 * (P + P.T)
-    S = H @ P @ H.T + R
-    S = 0.5 * (S + S.T)
+    with np.errstate(all="ignore"):
+        P = 0.5 * (P + P.T)
+        S = 0.5 * (H @ P @ H.T + R + (H @ P @ H.T + R).T)
+    no_gain = f"no stabilising steady-state Kalman gain exists for these Q and R; {advice}."
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(S))):
-        raise ModelError(
-            f"no stabilising steady-state Kalman gain exists for these Q and R; {advice}."
-        )
-    L = np.linalg.solve(S, H @ P).T
-    rho = spectral_radius(F - F @ L @ H)
+        raise ModelError(no_gain)
+    try:
+        L = np.linalg.solve(S, H @ P).T
+    except np.linalg.LinAlgError as exc:
+        raise ModelError(no_gain) from exc
+    with np.errstate(all="ignore"):
+        closed = F - F @ L @ H
+    if not np.all(np.isfinite(closed)):
+        raise ModelError(no_gain)
+    rho = spectral_radius(closed)
     if rho >= 1.0:
         raise ModelError(
             f"no stabilising steady-state Kalman gain exists for these Q and R: the DARE solution "

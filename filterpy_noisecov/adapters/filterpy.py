@@ -109,7 +109,7 @@ def _matrix_attr(kf: Any, name: str, shape: tuple[int, int]) -> FloatArray:
         raise DimensionError(
             f"the filter has no attribute {name}; expected a filterpy KalmanFilter."
         )
-    arr = np.asarray(value, dtype=np.float64)
+    arr = as_float_array(value, f"kf.{name}")
     if arr.ndim != 2:
         raise DimensionError(
             f"kf.{name} has {arr.ndim} dimension(s) (value {arr!r}) but must be a 2-D {shape} "
@@ -151,7 +151,10 @@ def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full")
     >>> model_from_filter(kf, "scale").noise_input.shape  # kf.Q has rank 1
     (2, 1)
     """
-    alpha = float(getattr(kf, "alpha", 1.0))
+    alpha_value = getattr(kf, "alpha", 1.0)
+    if isinstance(alpha_value, bool) or not isinstance(alpha_value, (int, float, np.number)):
+        raise ModelError(f"kf.alpha is {alpha_value!r}; expected a number (1 for a plain filter).")
+    alpha = float(alpha_value)
     if alpha != 1.0:
         raise ModelError(
             f"kf.alpha = {alpha} (a fading-memory filter) changes the model the noise covariances "
@@ -242,10 +245,14 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
     """
     dim_x = _dims(kf)[0]
     if not _is_saver(zs):
-        return (
-            np.asarray(kf.x, dtype=np.float64).reshape(-1),
-            np.asarray(kf.P, dtype=np.float64),
-        )
+        x0 = as_float_array(getattr(kf, "x", np.zeros(dim_x)), "kf.x").reshape(-1)
+        P0 = as_float_array(getattr(kf, "P", np.eye(dim_x)), "kf.P")
+        if x0.shape != (dim_x,) or P0.shape != (dim_x, dim_x):
+            raise DimensionError(
+                f"kf.x has {x0.size} entries and kf.P shape {P0.shape}, but the filter has "
+                f"dim_x = {dim_x}: expected ({dim_x}, 1) and ({dim_x}, {dim_x})."
+            )
+        return x0, P0
     x_prior = getattr(zs, "x_prior", None)
     if not x_prior:
         raise DataError(
@@ -258,7 +265,7 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
     if x0.shape != (dim_x,):
         raise DimensionError(f"zs.x_prior[0] has {x0.size} entries but the filter has {dim_x}.")
     P_prior = getattr(zs, "P_prior", None)
-    P0 = as_float_array(P_prior[0], "zs.P_prior[0]") if P_prior else np.asarray(kf.P, float)
+    P0 = as_float_array(P_prior[0] if P_prior else kf.P, "zs.P_prior[0]")
     return x0, P0
 
 
@@ -390,8 +397,8 @@ def tune(
         u = as_measurement_log(us, model.n_inputs, "us")
         if u.shape[0] != z.shape[0]:
             raise DimensionError(f"us has {u.shape[0]} steps but zs has {z.shape[0]}.")
-    Q_old = np.asarray(kf.Q, dtype=np.float64)
-    R_old = np.asarray(kf.R, dtype=np.float64)
+    Q_old = _matrix_attr(kf, "Q", (model.n_states, model.n_states))
+    R_old = _matrix_attr(kf, "R", (model.n_outputs, model.n_outputs))
     structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
     named = q_structure if isinstance(q_structure, str) else None
     Qw_old = (
