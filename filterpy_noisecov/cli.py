@@ -156,13 +156,18 @@ def _estimate_command(args: argparse.Namespace) -> int:
     from ._result import NoiseCovEstimate
     from .adapters._common import run_estimator
     from .estimators.cm import estimate_cm
-    from .exceptions import NoiseCovError
+    from .exceptions import ModelError, NoiseCovError
 
     vocabulary = Vocabulary(**CLI_VOCABULARY_TEXT)
     try:
         model, extras = read_model(args.model)
         z, u = read_data(args.data, model)
         structure = NoiseStructure(Q=args.q_structure, R=args.r_structure)
+        if args.method != "cm" and "filter_gain" in extras:
+            raise ModelError(
+                f"{args.model} gives a filter_gain, which only the correlation method uses; "
+                f"--method {args.method} starts from Q0 and R0: replace filter_gain by them."
+            )
         est: NoiseCovEstimate
         if args.method == "cm" and "filter_gain" in extras:
             est = estimate_cm(
