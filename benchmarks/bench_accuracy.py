@@ -188,13 +188,11 @@ def _rmse_curve(quick: bool) -> dict[str, Any]:
 
 
 def figure(result: dict[str, Any], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     curve = result["rmse_curve"]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.loglog(curve["n"], curve["rmse_Q"], "o-", label="CM(K = 0.2): RMSE of Q")
     ax.loglog(curve["n"], curve["crlb_sd_Q"], "k--", label="sqrt(CRLB) of Q")
     ax.loglog(curve["n"], curve["rmse_R"], "s-", label="CM(K = 0.2): RMSE of R")
@@ -205,7 +203,6 @@ def figure(result: dict[str, Any], path: Path) -> Path:
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 

@@ -101,14 +101,12 @@ def run(quick: bool = False) -> dict[str, Any]:
 
 
 def figure(result: dict[str, Any], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     rows = result["vs_n_samples"]
     N = [r["n_samples"] for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.loglog(N, [r["cm_seconds"] for r in rows], "o-", label="CM (one log)")
     measured = [r for r in rows if not r["threeom_extrapolated"]]
     ax.loglog(
@@ -132,7 +130,6 @@ def figure(result: dict[str, Any], path: Path) -> Path:
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._gain import check_filter_gain, closed_loop_matrix
+from ._arguments import check_filter_gain, closed_loop_matrix
+from ._innovations import innovation_chunk
 from ._linalg import FloatArray, SchurForm
 from ._model import LinearModel
 from ._validation import as_covariance, as_float_array, check_count, data_scale
@@ -80,14 +81,64 @@ def sample_autocovariance(
 def lagged_products(e: FloatArray, n_lags: int) -> FloatArray:
     """Unchecked kernel of :func:`sample_autocovariance` (no burn-in)."""
     n_kept = e.shape[-2]
-    lead = e.shape[:-2]
-    p = e.shape[-1]
-    out = np.empty((*lead, n_lags, p, p))
+    return np.asarray(lagged_sums(e, 0, n_lags) / (n_kept - np.arange(n_lags))[:, None, None])
+
+
+def lagged_sums(e: FloatArray, offset: int, n_lags: int) -> FloatArray:
+    """``sum_k e[k+j] e[k]^T`` over the pairs whose later sample lies at or after ``offset``.
+
+    ``e[..., :offset, :]`` are the last samples of a previous stretch, carried
+    so that pairs across the boundary count once (streaming in chunks).
+    """
+    n = e.shape[-2]
+    out = np.empty((*e.shape[:-2], n_lags, e.shape[-1], e.shape[-1]))
     for j in range(n_lags):
-        later = e[..., j:, :]
-        earlier = e[..., : n_kept - j, :]
-        out[..., j, :, :] = np.swapaxes(later, -1, -2) @ earlier / (n_kept - j)
+        first = max(offset, j)
+        out[..., j, :, :] = np.swapaxes(e[..., first:, :], -1, -2) @ e[..., first - j : n - j, :]
     return out
+
+
+#: Elements (runs x samples x states) per chunk of the streamed innovation filter.
+CHUNK_ELEMENTS = 2**20
+
+
+def streamed_autocovariance(
+    model: LinearModel,
+    z: FloatArray,
+    filter_gain: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    n_lags: int,
+    burn_in: int,
+) -> FloatArray:
+    """Sample autocovariances of the innovations without holding them all in memory.
+
+    The log is filtered in time chunks (the state carried across), and the
+    lagged products are accumulated with the last ``n_lags - 1`` innovations of
+    the previous chunk, so the working memory is ``O(chunk * n)`` on top of the
+    data. Equal to ``lagged_products(innovations[burn_in:], n_lags)``.
+    """
+    n_samples = z.shape[-2]
+    lead = z.shape[:-2]
+    runs = int(np.prod(lead)) if lead else 1
+    chunk = max(256, CHUNK_ELEMENTS // max(runs * max(model.n_states, model.n_outputs), 1))
+    schur = SchurForm(closed_loop_matrix(model, filter_gain))
+    p = model.n_outputs
+    sums = np.zeros((*lead, n_lags, p, p))
+    prev = np.zeros((*lead, 0, p))
+    state = x0
+    for start in range(0, n_samples, chunk):
+        stop = min(start + chunk, n_samples)
+        e, state = innovation_chunk(
+            model, z[..., start:stop, :], filter_gain, u[..., start:stop, :], state, schur
+        )
+        if stop <= burn_in:
+            continue
+        ext = np.concatenate([prev, e[..., max(burn_in - start, 0) :, :]], axis=-2)
+        sums += lagged_sums(ext, prev.shape[-2], n_lags)
+        prev = ext[..., ext.shape[-2] - (n_lags - 1) :, :] if n_lags > 1 else ext[..., :0, :]
+    kept_total = n_samples - burn_in
+    return np.asarray(sums / (kept_total - np.arange(n_lags))[:, None, None])
 
 
 class AutocovarianceMap:

@@ -40,7 +40,7 @@ def _threeom(
         with warnings.catch_warnings():  # diverged runs are counted in the table instead,
             warnings.simplefilter("ignore", DivergenceWarning)  # and the spread is the table
             warnings.simplefilter("ignore", ShortLogWarning)
-            return estimate_threeom(model, z, Q0=q0, R0=r0, x0=x0, P0=1.0, variant=variant)  # type: ignore[arg-type]
+            return estimate_threeom(model, z, Q0=q0, R0=r0, x0=x0, P0=1.0, variant=variant)
 
     return run
 
@@ -170,10 +170,7 @@ def plot_slide17(path: str | Path, *, n_runs: int = 200, rng: int = 2009) -> Pat
     slide's linear coordinates a quarter of the 3-OM runs drive Q below zero
     early on. One run is drawn thin, the mean over ``n_runs`` runs thick.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # the object API: no global backend change
 
     ex = seed_example()
     z = simulate(ex.model, ex.Q, ex.R, ex.n_samples, x0=ex.x0, P0=ex.P0, n_runs=n_runs, rng=rng)
@@ -188,12 +185,13 @@ def plot_slide17(path: str | Path, *, n_runs: int = 200, rng: int = 2009) -> Pat
         "P_xtheta0": 0.5,
         "return_trajectory": True,
     }
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     steps = np.arange(ex.n_samples)
     for variant, colour, label in (("ekf", "tab:red", "plain EKF"), ("3-om", "tab:blue", "3-OM")):
         with warnings.catch_warnings():  # the EKF learns nothing: that is the figure's point
             warnings.simplefilter("ignore", ShortLogWarning)
-            est = estimate_threeom(ex.model, z, variant=variant, **common)  # type: ignore[arg-type]
+            est = estimate_threeom(ex.model, z, variant=variant, **common)
         assert est.trajectory is not None
         q = np.exp(est.trajectory.theta[:, :, 0])
         ax.plot(steps, q[0], color=colour, alpha=0.35, lw=0.8)
@@ -213,5 +211,4 @@ def plot_slide17(path: str | Path, *, n_runs: int = 200, rng: int = 2009) -> Pat
     fig.tight_layout()
     out = Path(path)
     fig.savefig(out, dpi=120)
-    plt.close(fig)
     return out

@@ -1,4 +1,4 @@
-"""The single entry point :func:`estimate`, dispatching on ``method``."""
+"""The single entry point :func:`estimate`, dispatching on ``method`` through the registry."""
 
 from __future__ import annotations
 
@@ -6,40 +6,16 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
-from ._model import LinearModel, NoiseStructure
-from ._parametrisation import Parametrisation
+from ._model import LinearModel
 from ._result import NoiseCovEstimate
-from .estimators.cm import (
-    DEFAULT_MAX_ITERATIONS,
-    DEFAULT_RANK_RTOL,
-    DEFAULT_TOLERANCE,
-    Constraint,
-    estimate_cm,
-)
-from .estimators.threeom import Variant, estimate_threeom
-from .exceptions import ModelError
+from .estimators import cm as _cm  # noqa: F401 - registers "cm"
+from .estimators import threeom as _threeom  # noqa: F401 - registers "threeom" and "ekf"
+from .estimators._registry import Data, get, make_options, methods
 
-#: Methods accepted by :func:`estimate`.
-METHODS = ("cm", "threeom", "ekf")
+__all__ = ["METHODS", "estimate"]
 
-_COMMON = {"Q0", "R0", "inputs", "x0", "structure"}
-_OPTIONS = {
-    "cm": _COMMON
-    | {
-        "filter_gain",
-        "n_lags",
-        "burn_in",
-        "constraint",
-        "rank_rtol",
-        "refine",
-        "max_iterations",
-        "tolerance",
-    },
-    "threeom": _COMMON
-    | {"P0", "parametrisation", "P_theta0", "P_xtheta0", "Q_theta", "variant", "return_trajectory"},
-    "ekf": _COMMON
-    | {"P0", "parametrisation", "P_theta0", "P_xtheta0", "Q_theta", "return_trajectory"},
-}
+#: Methods accepted by :func:`estimate` (the registry, see ``estimators._registry``).
+METHODS = methods()
 
 
 def estimate(
@@ -47,26 +23,9 @@ def estimate(
     measurements: ArrayLike,
     *,
     method: str = "cm",
-    Q0: ArrayLike | None = None,
-    R0: ArrayLike | None = None,
     inputs: ArrayLike | None = None,
     x0: ArrayLike | None = None,
-    structure: NoiseStructure | None = None,
-    filter_gain: ArrayLike | None = None,
-    n_lags: int | None = None,
-    burn_in: int | None = None,
-    constraint: Constraint | None = None,
-    rank_rtol: float | None = None,
-    refine: bool | None = None,
-    max_iterations: int | None = None,
-    tolerance: float | None = None,
-    P0: ArrayLike | None = None,
-    parametrisation: Parametrisation | None = None,
-    P_theta0: ArrayLike | None = None,
-    P_xtheta0: ArrayLike | None = None,
-    Q_theta: ArrayLike | None = None,
-    variant: Variant | None = None,
-    return_trajectory: bool | None = None,
+    **options: Any,
 ) -> NoiseCovEstimate:
     """Estimate the noise covariances ``Q`` and ``R`` of ``model`` from measurements.
 
@@ -84,13 +43,18 @@ def estimate(
         ``"threeom"``: the recursive third-order-moment estimator
         (:func:`estimate_threeom`), also for time-varying models.
         ``"ekf"``: the plain augmented EKF, a baseline that cannot learn Q.
-    Q0, R0, inputs, x0, structure
-        Initial guesses, known inputs, filter start and free elements; see the
-        per-method functions.
-    filter_gain, n_lags, burn_in, constraint, rank_rtol, refine, max_iterations, tolerance
-        Options of the correlation method (:func:`estimate_cm`).
-    P0, parametrisation, P_theta0, P_xtheta0, Q_theta, variant, return_trajectory
-        Options of the recursive estimators (:func:`estimate_threeom`).
+        Any method registered with
+        :func:`filterpy_noisecov.estimators._registry.register` is accepted.
+    inputs : (N, m) or (n_runs, N, m) array_like, optional
+        Known inputs (required when the model has ``B``/``D``).
+    x0 : (n,) or (n_runs, n) array_like, optional
+        Prior state estimate of the first measurement (zeros).
+    **options
+        The method's options, e.g. ``Q0``, ``R0``, ``structure`` (every
+        method) and ``filter_gain``, ``n_lags``, ``refine`` (CM) or ``P0``,
+        ``parametrisation`` (3-OM); each is documented with its method's
+        function. A name the method does not take raises a ``ModelError``
+        that names the method it belongs to.
 
     Returns
     -------
@@ -117,62 +81,5 @@ def estimate(
     >>> est3.method, est3.Q.shape
     ('threeom', (200, 1, 1))
     """
-    given = {
-        name: value
-        for name, value in {
-            "Q0": Q0,
-            "R0": R0,
-            "inputs": inputs,
-            "x0": x0,
-            "structure": structure,
-            "filter_gain": filter_gain,
-            "n_lags": n_lags,
-            "burn_in": burn_in,
-            "constraint": constraint,
-            "rank_rtol": rank_rtol,
-            "refine": refine,
-            "max_iterations": max_iterations,
-            "tolerance": tolerance,
-            "P0": P0,
-            "parametrisation": parametrisation,
-            "P_theta0": P_theta0,
-            "P_xtheta0": P_xtheta0,
-            "Q_theta": Q_theta,
-            "variant": variant,
-            "return_trajectory": return_trajectory,
-        }.items()
-        if value is not None
-    }
-    if not isinstance(method, str) or method not in _OPTIONS:
-        raise ModelError(f"method must be one of {METHODS}, got {method!r}.")
-    stray = sorted(set(given) - _OPTIONS[method])
-    if stray:
-        owners = {name: [m for m in METHODS if name in _OPTIONS[m]] for name in stray}
-        described = ", ".join(f"{name} (for method={owners[name]})" for name in stray)
-        raise ModelError(f"option(s) {described} do not apply to method={method!r}; remove them.")
-    if method == "cm":
-        return estimate_cm(
-            model,
-            measurements,
-            filter_gain=filter_gain,
-            Q0=Q0,
-            R0=R0,
-            inputs=inputs,
-            x0=x0,
-            n_lags=n_lags,
-            burn_in=burn_in,
-            structure=structure,
-            constraint="psd" if constraint is None else constraint,
-            rank_rtol=DEFAULT_RANK_RTOL if rank_rtol is None else rank_rtol,
-            refine=False if refine is None else refine,
-            max_iterations=DEFAULT_MAX_ITERATIONS if max_iterations is None else max_iterations,
-            tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance,
-        )
-    if Q0 is None or R0 is None:
-        raise ModelError(f"method={method!r} needs initial guesses Q0 and R0.")
-    recursive: dict[str, Any] = {
-        k: v for k, v in given.items() if k not in ("Q0", "R0") and k in _OPTIONS[method]
-    }
-    if method == "ekf":
-        recursive["variant"] = "ekf"
-    return estimate_threeom(model, measurements, Q0=Q0, R0=R0, **recursive)
+    estimator = get(method)
+    return estimator.run(model, Data(measurements, inputs, x0), make_options(method, options))

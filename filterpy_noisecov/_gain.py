@@ -36,8 +36,8 @@ from numpy.typing import ArrayLike
 
 from ._linalg import FloatArray, project_psd, spectral_radius
 from ._model import LinearModel
-from ._validation import as_covariance, as_matrix
-from .exceptions import ModelError, NoiseCovError, UnstableFilterError
+from ._validation import as_covariance
+from .exceptions import ModelError, NoiseCovError
 
 __all__ = [
     "BURN_IN_DECAY",
@@ -47,8 +47,6 @@ __all__ = [
     "SteadyStateGain",
     "UsableFilter",
     "burn_in_for",
-    "check_filter_gain",
-    "closed_loop_matrix",
     "steady_state_gain",
     "transient_left",
     "usable_filter",
@@ -173,30 +171,6 @@ def _dare_gain(model: LinearModel, Q: FloatArray, R: FloatArray) -> SteadyStateG
         )
     posterior = (np.eye(model.n_states) - L @ H) @ P
     return SteadyStateGain(L, F @ L, P, 0.5 * (posterior + posterior.T), S)
-
-
-def closed_loop_matrix(model: LinearModel, filter_gain: FloatArray) -> FloatArray:
-    """Prediction-error dynamics ``Fbar = F - K_p H = F (I - L H)``."""
-    return np.asarray(model.F @ (np.eye(model.n_states) - filter_gain @ model.H))
-
-
-def check_filter_gain(model: LinearModel, filter_gain: ArrayLike) -> FloatArray:
-    """Validate a filter-form gain's shape and the stability of ``F - K_p H``."""
-    model.require_time_invariant("a fixed-gain innovation filter")
-    L = as_matrix(filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True)
-    rho = spectral_radius(closed_loop_matrix(model, L))
-    if rho >= 1.0:
-        if not np.any(L):
-            raise UnstableFilterError(
-                f"the K = 0 predictor needs a stable F, but rho(F) = {rho:.6g} >= 1; "
-                "pass a stabilising filter_gain, or Q0 and R0 so the steady-state gain is used."
-            )
-        raise UnstableFilterError(
-            f"the innovation filter is unstable: rho(F - K_p H) = {rho:.6g} >= 1 with "
-            "K_p = F @ filter_gain; pass a stabilising filter-form gain (e.g. from "
-            "steady_state_gain(model, Q0, R0).filter_gain)."
-        )
-    return L
 
 
 def burn_in_for(

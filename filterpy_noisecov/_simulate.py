@@ -7,7 +7,7 @@ from typing import Literal, overload
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._innovations import as_initial_state, as_inputs
+from ._arguments import as_initial_state, as_inputs
 from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply, spectral_radius
 from ._model import LinearModel
 from ._validation import as_covariance, check_count

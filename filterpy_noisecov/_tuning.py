@@ -17,7 +17,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.stats
 
-from ._gain import SteadyStateGain, UsableFilter, burn_in_for, closed_loop_matrix, usable_filter
+from ._arguments import closed_loop_matrix
+from ._gain import SteadyStateGain, UsableFilter, burn_in_for, usable_filter
 from ._innovations import fixed_gain_innovations
 from ._linalg import FloatArray
 from ._model import LinearModel

@@ -9,6 +9,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from . import __version__
 
@@ -82,57 +83,65 @@ def build_parser() -> argparse.ArgumentParser:
     )
     est.add_argument("model", help="model file (.json or .npz)")
     est.add_argument("data", help="data file (.csv, .npy or .npz)")
-    est.add_argument("--method", choices=("cm", "threeom"), default="cm", help="estimator (cm)")
+    from .estimators._registry import get, methods
+
+    names = methods()
+    est.add_argument(
+        "--method",
+        choices=names,
+        default="cm",
+        help="estimator (cm): " + "; ".join(f"{m}: {get(m).description}" for m in names),
+    )
     est.add_argument(
         "--q-structure", default="full", choices=("full", "diagonal"), help="Q structure"
     )
     est.add_argument(
         "--r-structure", default="full", choices=("full", "diagonal"), help="R structure"
     )
-    est.add_argument(
-        "--n-lags", type=_count(1), default=None, help="autocovariance lags (default: n + 1)"
-    )
-    est.add_argument(
-        "--burn-in", type=_count(0), default=None, help="innovations dropped at the start"
-    )
-    est.add_argument(
-        "--max-iterations", type=_count(1), default=5, help="most refinement passes (5)"
-    )
-    est.add_argument(
-        "--tolerance",
-        type=_positive_float,
-        default=0.25,
-        help="refinement stops below this many standard errors (0.25)",
-    )
+    _add_option_flags(est)
     est.add_argument(
         "--json", metavar="FILE", help="write the result as JSON to FILE ('-' = stdout)"
     )
     return parser
 
 
-def _count(minimum: int) -> Callable[[str], int]:
-    """argparse type: an integer >= minimum."""
+def _add_option_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per option that a registered method marks for the command line.
 
-    def parse(text: str) -> int:
+    Defaults are left out (argparse.SUPPRESS): an option not given keeps the
+    method's own default, and one given for a method that does not take it is
+    refused when the options are built.
+    """
+    import dataclasses
+
+    from .estimators._registry import get, methods
+
+    seen: dict[str, list[str]] = {}
+    for method in methods():
+        for f in dataclasses.fields(get(method).options):
+            if "cli" in f.metadata:
+                seen.setdefault(f.name, []).append(method)
+                if len(seen[f.name]) == 1:
+                    spec = f.metadata["cli"]
+                    parser.add_argument(
+                        "--" + f.name.replace("_", "-"),
+                        dest=f.name,
+                        type=_flag_type(spec["type"]),
+                        default=argparse.SUPPRESS,
+                        help=f"{spec['help']} [{method}]",
+                    )
+
+
+def _flag_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """An option's parser, with its errors turned into argparse's (exit 2, one line)."""
+
+    def wrapped(text: str) -> Any:
         try:
-            value = int(text)
+            return parse(text)
         except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from exc
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
-        return value
+            raise argparse.ArgumentTypeError(str(exc)) from exc
 
-    return parse
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from exc
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
+    return wrapped
 
 
 #: How the fixes of an unidentifiable structure are spelled for the command line.
@@ -148,54 +157,44 @@ CLI_VOCABULARY_TEXT = {
 
 
 def _estimate_command(args: argparse.Namespace) -> int:
+    import dataclasses
+
     import numpy as np
 
     from ._files import read_data, read_model
     from ._identifiability import Vocabulary
     from ._model import NoiseStructure
-    from ._result import NoiseCovEstimate
-    from .adapters._common import run_estimator
-    from .estimators.cm import estimate_cm
+    from .adapters._common import run_for_tuning
+    from .estimators._registry import Data, get, make_options, methods
     from .exceptions import ModelError, NoiseCovError
 
-    vocabulary = Vocabulary(**CLI_VOCABULARY_TEXT)
+    flags = {f.name for m in methods() for f in dataclasses.fields(get(m).options)}
+    options = {k: v for k, v in vars(args).items() if k in flags}
     try:
         model, extras = read_model(args.model)
         z, u = read_data(args.data, model)
         structure = NoiseStructure(Q=args.q_structure, R=args.r_structure)
-        if args.method != "cm" and "filter_gain" in extras:
-            raise ModelError(
-                f"{args.model} gives a filter_gain, which only the correlation method uses; "
-                f"--method {args.method} starts from Q0 and R0: replace filter_gain by them."
-            )
-        est: NoiseCovEstimate
-        if args.method == "cm" and "filter_gain" in extras:
-            est = estimate_cm(
-                model,
-                z,
-                filter_gain=extras["filter_gain"],
-                inputs=u,
-                structure=structure,
-                n_lags=args.n_lags,
-                burn_in=args.burn_in,
-            )
+        if "filter_gain" in extras:  # one pass of the method with that gain, as estimate() does
+            if args.method != "cm":
+                raise ModelError(
+                    f"{args.model} gives a filter_gain, which only the correlation method uses; "
+                    f"--method {args.method} starts from Q0 and R0: replace filter_gain by them."
+                )
+            given = options | {"filter_gain": extras["filter_gain"], "structure": structure}
+            est = get("cm").run(model, Data(z, u), make_options("cm", given))
         else:
-            est = run_estimator(
+            est = run_for_tuning(
                 model,
                 z,
                 args.method,
-                extras.get("Q0", np.eye(model.n_noise)),
-                extras.get("R0", np.eye(model.n_outputs)),
+                Q0=extras.get("Q0", np.eye(model.n_noise)),
+                R0=extras.get("R0", np.eye(model.n_outputs)),
+                structure=structure,
                 inputs=u,
                 x0=None,
                 P0=None,
-                structure=structure,
-                max_iterations=args.max_iterations,
-                tolerance=args.tolerance,
-                n_lags=args.n_lags,
-                burn_in=args.burn_in,
-                constraint="psd",
-                vocabulary=vocabulary,
+                options=options,
+                vocabulary=Vocabulary(**CLI_VOCABULARY_TEXT),
             )
     except NoiseCovError as exc:
         print(f"noisecov: {exc}", file=sys.stderr)

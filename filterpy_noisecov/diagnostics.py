@@ -198,16 +198,14 @@ def whiteness(
 def plot_autocorrelation(reports: Mapping[str, WhitenessReport], path: str | None = None) -> Any:
     """Plot the normalised innovation autocorrelation of several reports (e.g. before/after).
 
-    matplotlib is imported only here. Returns the figure; with ``path`` it is
+    matplotlib is imported only here (its object API: no global state or backend
+    change). Returns the figure; with ``path`` it is
     also saved there.
     """
-    import matplotlib
+    from matplotlib.figure import Figure  # the object API: no global backend change
 
-    if path is not None:
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig = Figure(figsize=(7, 3.5))
+    ax = fig.subplots()
     for offset, (label, report) in enumerate(reports.items()):
         rho = report.autocorrelation
         lags = np.arange(1, rho.shape[0] + 1)

@@ -274,7 +274,7 @@ def test_measurement_errors(two_state_logs):
         tune(kf, bad)
     with pytest.raises(DimensionError, match=r"us was given but kf.B is None"):
         tune(kf, z[:1000], us=np.ones((1000, 1)))
-    with pytest.raises(ModelError, match="method must be 'cm' or 'threeom'"):
+    with pytest.raises(ModelError, match=r"method must be one of \("):
         tune(kf, z[:1000], method="mle")
     with pytest.raises(DimensionError, match="max_iterations must be a positive integer, got 0"):
         tune(kf, z[:1000], max_iterations=0)
@@ -423,7 +423,7 @@ def test_continuous_system_needs_dt_and_uses_van_loan():
         (
             {"disturbance_inputs": ["w"], "method": "magic"},
             ModelError,
-            "method must be 'cm' or 'threeom'",
+            r"method must be one of \(",
         ),
     ],
 )

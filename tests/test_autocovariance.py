@@ -86,8 +86,8 @@ def test_sample_converges_to_theoretical_autocovariance():
 def test_streamed_autocovariance_equals_the_direct_one(monkeypatch, burn_in):
     """Chunked filtering (state carried over, lag products across chunk edges) gives the
     same autocovariances as filtering the whole log at once."""
-    import filterpy_noisecov._innovations as inn
-    from filterpy_noisecov._autocovariance import lagged_products
+    import filterpy_noisecov._autocovariance as ac
+    from filterpy_noisecov._innovations import fixed_gain_innovations
 
     model = LinearModel([[0.8, 0.3], [-0.2, 0.6]], [[1.0, 0.0], [0.5, 1.0]], B=[[1.0], [0.0]])
     rng = np.random.default_rng(0)
@@ -95,7 +95,7 @@ def test_streamed_autocovariance_equals_the_direct_one(monkeypatch, burn_in):
     z = simulate(model, np.eye(2) * 0.3, np.eye(2) * 0.5, 5000, inputs=u, n_runs=3, rng=1)
     L = steady_state_gain(model, np.eye(2), np.eye(2)).filter_gain
     x0 = np.array([1.0, 2.0])
-    whole = lagged_products(inn.fixed_gain_innovations(model, z, L, u, x0)[..., burn_in:, :], 4)
-    monkeypatch.setattr(inn, "CHUNK_ELEMENTS", 300)  # 256-sample chunks: 20 of them
-    chunked = inn.streamed_autocovariance(model, z, L, u, x0, 4, burn_in)
+    whole = ac.lagged_products(fixed_gain_innovations(model, z, L, u, x0)[..., burn_in:, :], 4)
+    monkeypatch.setattr(ac, "CHUNK_ELEMENTS", 300)  # 256-sample chunks: 20 of them
+    chunked = ac.streamed_autocovariance(model, z, L, u, x0, 4, burn_in)
     assert np.allclose(chunked, whole, rtol=1e-12, atol=1e-14)

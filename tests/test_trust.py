@@ -142,7 +142,10 @@ def _apply(hint, model, structure, n_lags):
         return thinner, structure, n_lags
     if hint.kind == "known":
         return model, NoiseStructure(Q=structure.Q, R=np.eye(model.n_outputs)), n_lags
-    free = {"Q": np.full((model.n_noise,) * 2, np.nan), "R": np.full((model.n_outputs,) * 2, np.nan)}
+    free = {
+        "Q": np.full((model.n_noise,) * 2, np.nan),
+        "R": np.full((model.n_outputs,) * 2, np.nan),
+    }
     for name in hint.names:  # e.g. "Q[1,1]"
         i, j = (int(v) for v in name[2:-1].split(","))
         free[name[0]][i, j] = free[name[0]][j, i] = 0.3
@@ -213,9 +216,7 @@ def test_kincar_fusion_tuned_from_the_truth_is_near_optimal(seed):
     if est.estimate.on_boundary:
         assert BoundaryWarning in kinds
     optimal = steady_state_gain(truth, Q, R).predictor_gain
-    ratio = _prediction_mse(truth, Q, R, est.predictor_gain) / _prediction_mse(
-        truth, Q, R, optimal
-    )
+    ratio = _prediction_mse(truth, Q, R, est.predictor_gain) / _prediction_mse(truth, Q, R, optimal)
     assert ratio < 1.5
     assert est.report.time_constant <= 50_000 / 10
     after = est.report.after

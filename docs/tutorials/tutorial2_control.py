@@ -7,11 +7,8 @@ import sys
 from pathlib import Path
 
 import control
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 from filterpy_noisecov import LinearModel, estimate_statespace, simulate
 
@@ -55,7 +52,8 @@ print(
     f"{step.outputs[0, -1]:.3f}"
 )
 
-fig, ax = plt.subplots(figsize=(7, 3.5))
+fig = Figure(figsize=(7, 3.5))
+ax = fig.subplots()
 ax.plot(T, x[:300, 1], label="true velocity")
 ax.plot(T, xhat[:, 1], "--", label="estimated velocity (tuned estimator)")
 ax.set_xlabel("time [s]")

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from .._identifiability import Hint, Vocabulary, counting_bound, describe_unidentifiable
 from .._linalg import FloatArray
 from .._model import LinearModel, NoiseStructure
 from .._result import NoiseCovEstimate
-from ..estimators.cm import estimate_cm
-from ..estimators.threeom import estimate_threeom
-from ..exceptions import IdentifiabilityError, ModelError
+from ..estimators._registry import Data, get, make_options
+from ..exceptions import IdentifiabilityError
 
-__all__ = ["run_estimator"]
+__all__ = ["reworded", "run_for_tuning"]
 
 
 def reworded(
@@ -35,50 +37,31 @@ def reworded(
     return IdentifiabilityError(message, report=exc.report, hints=hints, context=context)
 
 
-def run_estimator(
+def run_for_tuning(
     model: LinearModel,
     z: FloatArray,
     method: str,
+    *,
     Q0: FloatArray,
     R0: FloatArray,
-    *,
+    structure: NoiseStructure,
     inputs: FloatArray | None,
     x0: FloatArray | None,
     P0: FloatArray | None,
-    structure: NoiseStructure,
-    max_iterations: int,
-    tolerance: float,
-    n_lags: int | None,
-    burn_in: int | None,
-    constraint: str,
+    options: Mapping[str, Any],
     vocabulary: Vocabulary,
 ) -> NoiseCovEstimate:
-    """The adapters' estimation step: refined CM or one 3-OM pass from (Q0, R0).
+    """The adapters' estimation step: any registered method, started from what the filter
+    or system knows (``Q0``, ``R0``, ``structure``, ``P0``) with the method's tuning
+    defaults (CM: ``refine=True``), and the caller's other ``options``.
 
     An :class:`IdentifiabilityError` is re-raised with its fixes spelled in
     ``vocabulary`` (the adapter's own options).
     """
-    if method == "cm":
-        try:
-            return estimate_cm(
-                model,
-                z,
-                Q0=Q0,
-                R0=R0,
-                inputs=inputs,
-                x0=x0,
-                structure=structure,
-                n_lags=n_lags,
-                burn_in=burn_in,
-                constraint=constraint,  # type: ignore[arg-type]
-                refine=True,
-                max_iterations=max_iterations,
-                tolerance=tolerance,
-            )
-        except IdentifiabilityError as exc:
-            raise reworded(exc, vocabulary) from exc
-    if method == "threeom":
-        return estimate_threeom(
-            model, z, Q0=Q0, R0=R0, x0=x0, P0=P0, inputs=inputs, structure=structure
-        )
-    raise ModelError(f"method must be 'cm' or 'threeom', got {method!r}.")
+    estimator = get(method)
+    known = {"Q0": Q0, "R0": R0, "structure": structure, "P0": P0}
+    opts = make_options(method, options, tuning=known)
+    try:
+        return estimator.run(model, Data(z, inputs, x0), opts)
+    except IdentifiabilityError as exc:
+        raise reworded(exc, vocabulary) from exc

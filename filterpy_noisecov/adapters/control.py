@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -31,9 +31,8 @@ from .._model import (
 from .._result import NoiseCovEstimate, _freeze
 from .._tuning import TuningReport, tuning_report
 from .._validation import as_covariance
-from ..estimators.cm import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
 from ..exceptions import DimensionError, ModelError
-from ._common import run_estimator
+from ._common import run_for_tuning
 
 __all__ = [
     "STATESPACE_VOCABULARY",
@@ -294,18 +293,14 @@ def estimate_statespace(
     *,
     inputs: ArrayLike | None = None,
     disturbance_inputs: InputSpec = None,
-    method: Literal["cm", "threeom"] = "cm",
+    method: str = "cm",
     Q0: ArrayLike | None = None,
     R0: ArrayLike | None = None,
     dt: float | None = None,
     q_structure: StructureSpec = "full",
     r_structure: StructureSpec = "full",
     x0: ArrayLike | None = None,
-    max_iterations: int = DEFAULT_MAX_ITERATIONS,
-    tolerance: float = DEFAULT_TOLERANCE,
-    n_lags: int | None = None,
-    burn_in: int | None = None,
-    constraint: Literal["psd", "none"] = "psd",
+    **options: Any,
 ) -> StateSpaceEstimate:
     """Estimate the disturbance covariance Q and measurement noise R of a ``StateSpace``.
 
@@ -322,8 +317,8 @@ def estimate_statespace(
         (the disturbance columns are then ignored).
     disturbance_inputs : int, slice, list of int or str, optional
         Unknown white-noise inputs (default: all inputs).
-    method : {"cm", "threeom"}
-        As in :func:`filterpy_noisecov.tune`.
+    method : str, default "cm"
+        A registered method, as in :func:`filterpy_noisecov.tune`.
     Q0, R0 : array_like, optional
         Starting guesses (identity by default).
     dt : float, optional
@@ -331,8 +326,9 @@ def estimate_statespace(
     q_structure, r_structure : structure specs
     x0 : (n,) array_like, optional
         Prior state at the first sample (zeros).
-    max_iterations, tolerance, n_lags, burn_in, constraint
-        As in :func:`filterpy_noisecov.tune`.
+    **options
+        Options of the method (e.g. ``max_iterations``, ``n_lags``,
+        ``constraint`` for CM), as in :func:`filterpy_noisecov.tune`.
 
     Returns
     -------
@@ -390,21 +386,17 @@ def estimate_statespace(
     start_x = None if x0 is None else np.asarray(x0, dtype=np.float64)
     if method == "threeom" and sm.continuous:
         raise ModelError("method='threeom' needs a discrete system; sample it first.")
-    est = run_estimator(
+    est = run_for_tuning(
         model,
         y,
         method,
-        Qd0,
-        R0_arr,
+        Q0=Qd0,
+        R0=R0_arr,
+        structure=structure,
         inputs=u,
         x0=start_x,
         P0=None,
-        structure=structure,
-        max_iterations=max_iterations,
-        tolerance=tolerance,
-        n_lags=n_lags,
-        burn_in=burn_in,
-        constraint=constraint,
+        options=options,
         vocabulary=STATESPACE_VOCABULARY,
     )
     if sm.continuous:

@@ -22,14 +22,12 @@ from .._model import CovarianceStructure, LinearModel, NoiseStructure, Structure
 from .._tuning import TuningReport, tuning_report
 from .._validation import as_float_array
 from ..estimators.cm import (
-    DEFAULT_MAX_ITERATIONS,
-    DEFAULT_TOLERANCE,
     cm_design,
     default_n_lags,
     estimate_cm_from_autocovariance,
 )
 from ..exceptions import DataError, DimensionError, IdentifiabilityError, ModelError
-from ._common import reworded, run_estimator
+from ._common import reworded, run_for_tuning
 
 QStructure = Literal["full", "diagonal", "scale", "factor"]
 
@@ -311,14 +309,10 @@ def tune(
     zs: Any,
     *,
     us: ArrayLike | Sequence[Any] | None = None,
-    method: Literal["cm", "threeom"] = "cm",
+    method: str = "cm",
     q_structure: QStructure | StructureSpec = "full",
     r_structure: StructureSpec = "full",
-    max_iterations: int = DEFAULT_MAX_ITERATIONS,
-    tolerance: float = DEFAULT_TOLERANCE,
-    n_lags: int | None = None,
-    burn_in: int | None = None,
-    constraint: Literal["psd", "none"] = "psd",
+    **options: Any,
 ) -> Tuned:
     """Estimate Q and R from a measurement log and return a tuned copy of the filter.
 
@@ -344,20 +338,20 @@ def tune(
         ``x_prior[0]``, ``P_prior[0]``).
     us : (N, dim_u) array_like or list, optional
         Control inputs (``predict(u)``), required when ``kf.B`` is set.
-    method : {"cm", "threeom"}
-        Correlation method (refined, default) or 3-OM (one recursive pass
-        from ``kf.Q``, ``kf.R``, ``kf.x``, ``kf.P``).
+    method : str, default "cm"
+        A registered method: the correlation method (refined: ``refine=True``
+        is its tuning default) or 3-OM (one recursive pass from ``kf.Q``,
+        ``kf.R``, ``kf.x``, ``kf.P``).
     q_structure : {"full", "diagonal", "scale", "factor"} or structure spec
         What of Q is estimated; ``"scale"`` estimates a single factor on
         ``kf.Q`` (the ``var`` of ``Q_discrete_white_noise``).
     r_structure : structure spec
         ``"full"``, ``"diagonal"``, or a NaN pattern.
-    max_iterations : int, default 5
-        Most CM passes.
-    tolerance : float, default 0.25
-        Stop when every parameter moved less than this many standard errors.
-    n_lags, burn_in, constraint
-        As in :func:`filterpy_noisecov.estimate_cm`.
+    **options
+        Options of the method (e.g. ``max_iterations``, ``tolerance``,
+        ``n_lags``, ``burn_in``, ``constraint`` for CM; see
+        :func:`filterpy_noisecov.estimate_cm`, :func:`filterpy_noisecov.estimate_threeom`);
+        ``Q0``, ``R0``, ``P0`` and ``structure`` come from the filter.
 
     Returns
     -------
@@ -407,21 +401,17 @@ def tune(
         else Q_old
     )
     try:
-        estimate = run_estimator(
+        estimate = run_for_tuning(
             model,
             z,
             method,
-            Qw_old,
-            R_old,
+            Q0=Qw_old,
+            R0=R_old,
+            structure=structure,
             inputs=u,
             x0=x0,
             P0=P0,
-            structure=structure,
-            max_iterations=max_iterations,
-            tolerance=tolerance,
-            n_lags=n_lags,
-            burn_in=burn_in,
-            constraint=constraint,
+            options=options,
             vocabulary=FILTER_VOCABULARY,
         )
     except IdentifiabilityError as exc:
@@ -482,7 +472,7 @@ def tune_from_innovations(
     r_structure: StructureSpec = "full",
     n_lags: int | None = None,
     burn_in: int = 0,
-    constraint: Literal["psd", "none"] = "psd",
+    **options: Any,
 ) -> Tuned:
     """Tune from logged innovations of a fixed-gain filter, without re-running it.
 
@@ -497,10 +487,14 @@ def tune_from_innovations(
     innovations : (N, dim_z) array, list of columns, or a Saver (its ``y``)
     filter_gain : (dim_x, dim_z) array_like, optional
         The filter-form gain that produced the innovations (default ``kf.K``).
-    q_structure, r_structure, n_lags, constraint
+    q_structure, r_structure
         As in :func:`tune`.
+    n_lags : int, optional
+        Lags of the sample autocovariance (default as in :func:`tune`).
     burn_in : int, default 0
         Innovations dropped at the start.
+    **options
+        ``constraint``, ``rank_rtol``: as in :func:`filterpy_noisecov.estimate_cm`.
 
     Returns
     -------
@@ -535,7 +529,7 @@ def tune_from_innovations(
     structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
     try:
         est = estimate_cm_from_autocovariance(
-            model, C, filter_gain=L, structure=structure, constraint=constraint, n_used=n_used
+            model, C, filter_gain=L, structure=structure, n_used=n_used, **options
         )
     except IdentifiabilityError as exc:
         raise reworded(exc, FILTER_VOCABULARY) from exc

@@ -1,0 +1,405 @@
+"""The 3-OM recursion as kernels: a state record, one measurement update, one time update,
+the variants as strategy objects, and a cheap divergence check (see
+:mod:`filterpy_noisecov.estimators.threeom` for the equations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .._linalg import FloatArray, inverse_and_logdet, min_eigenvalues, project_psd
+from .._model import LinearModel
+from .._parametrisation import MatrixParametrisation
+from .._result import BoolArray
+
+#: A noise covariance more than this many times the data's mean square is a runaway.
+PLAUSIBILITY_BAND = 1e6
+
+
+class State(NamedTuple):
+    """Everything the recursion carries from one step to the next (batched over runs)."""
+
+    x: FloatArray  # (M, n) state mean
+    Px: FloatArray  # (M, n, n)
+    Pxt: FloatArray  # (M, n, k) cross covariance of state and theta
+    Pt: FloatArray  # (M, k, k)
+    moments: FloatArray  # (M, k, n, n) third moments (unused by the EKF)
+    theta: FloatArray  # (M, k)
+    R: FloatArray  # (M, p, p) at theta
+    dR: FloatArray  # (M, kr, p, p)
+
+
+class Update(NamedTuple):
+    """What one measurement update returns besides the new state."""
+
+    dtheta: FloatArray
+    fisher: FloatArray
+    loglik: FloatArray
+    sign: FloatArray
+
+
+class ThirdMoments:
+    """3-OM: third moments for the Q and R parts, and the quadratic innovation term."""
+
+    def innovation_moments(self, H: FloatArray, s: State, N: FloatArray) -> FloatArray:
+        """``G(i) = E[theta~_i e e^T] = H M(i) H^T + N(i)``."""
+        return np.asarray(H @ s.moments @ H.T + N)
+
+    def step(
+        self, C: FloatArray, S_inv: FloatArray, Sie: FloatArray, Gi: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Increment of theta and the information it gains, quadratic term included."""
+        dtheta, fisher = self.linear_step(C, S_inv, Sie)
+        T = S_inv[:, None] @ Gi  # S^-1 G(i)
+        dtheta = dtheta + 0.5 * (
+            np.einsum("ma,mkab,mb->mk", Sie, Gi, Sie) - np.einsum("mkaa->mk", T)
+        )
+        return dtheta, fisher + 0.5 * np.einsum("miab,mjba->mij", T, T)
+
+    @staticmethod
+    def linear_step(
+        C: FloatArray, S_inv: FloatArray, Sie: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """The increment linear in the innovation (what an EKF gets from ``P_xtheta``)."""
+        return np.einsum("mkp,mp->mk", C, Sie), C @ S_inv @ np.swapaxes(C, 1, 2)
+
+    def corrected(
+        self, s: State, A: FloatArray, K: FloatArray, N: FloatArray, Sie: FloatArray, H: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """``P_xtheta`` and ``M`` after the measurement update."""
+        drive = np.einsum("mkab,mb->mak", s.moments, Sie @ H)
+        Pxt = A @ (s.Pxt + drive) - K @ np.einsum("mkab,mb->mak", N, Sie)
+        KT = np.swapaxes(K, 1, 2)[:, None]
+        moments = A[:, None] @ s.moments @ np.swapaxes(A, 1, 2)[:, None] + K[:, None] @ N @ KT
+        return Pxt, moments
+
+    def predicted_moments(
+        self, F: FloatArray, G: FloatArray, moments: FloatArray, Pt: FloatArray, dQ: FloatArray
+    ) -> FloatArray:
+        """``M(i) = F M(i) F^T + G (sum_j P_theta[i, j] dQ_j) G^T``."""
+        kq = dQ.shape[1]
+        out = F @ moments @ F.T
+        if kq:
+            out = out + G @ np.einsum("mij,mjab->miab", Pt[:, :, :kq], dQ) @ G.T
+        return np.asarray(out)
+
+
+class SlideMoments(ThirdMoments):
+    """The update printed in the SYSID 2009 slides: third moments, no quadratic term."""
+
+    def step(
+        self, C: FloatArray, S_inv: FloatArray, Sie: FloatArray, Gi: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Only the term linear in the innovation."""
+        return self.linear_step(C, S_inv, Sie)
+
+
+class NoMoments(ThirdMoments):
+    """The plain augmented EKF: no third moments, no quadratic term."""
+
+    def innovation_moments(self, H: FloatArray, s: State, N: FloatArray) -> FloatArray:
+        """No moments: ``G(i)`` is only the R part (zero for the EKF)."""
+        return N
+
+    def step(
+        self, C: FloatArray, S_inv: FloatArray, Sie: FloatArray, Gi: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Only the term linear in the innovation."""
+        return self.linear_step(C, S_inv, Sie)
+
+    def corrected(
+        self, s: State, A: FloatArray, K: FloatArray, N: FloatArray, Sie: FloatArray, H: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """``P_xtheta`` through the Kalman update alone; no moments to carry."""
+        return A @ s.Pxt, s.moments
+
+    def predicted_moments(
+        self, F: FloatArray, G: FloatArray, moments: FloatArray, Pt: FloatArray, dQ: FloatArray
+    ) -> FloatArray:
+        """Nothing to propagate."""
+        return moments
+
+
+#: The recursion of each variant.
+VARIANTS: dict[str, ThirdMoments] = {
+    "3-om": ThirdMoments(),
+    "slide": SlideMoments(),
+    "ekf": NoMoments(),
+}
+
+
+def measurement_update(
+    s: State,
+    z: FloatArray,
+    u: FloatArray,
+    H: FloatArray,
+    D: FloatArray,
+    kq: int,
+    variant: ThirdMoments,
+) -> tuple[State, Update]:
+    """Condition the augmented state on one measurement (R, dR at theta[k|k-1])."""
+    p = H.shape[0]
+    e = z - s.x @ H.T - u @ D.T
+    S = H @ s.Px @ H.T + s.R
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    S_inv, logdet, sign = inverse_and_logdet(S)
+    K = s.Px @ H.T @ S_inv
+    A = np.eye(s.x.shape[1]) - K @ H
+    Sie = np.einsum("mab,mb->ma", S_inv, e)
+    loglik = -0.5 * (logdet + np.einsum("mp,mp->m", e, Sie) + p * np.log(2 * np.pi))
+    if isinstance(variant, NoMoments) or s.dR.shape[1] == 0:
+        N = np.zeros((*s.Pt.shape[:2], p, p))
+    else:
+        N = np.einsum("mij,mjab->miab", s.Pt[:, :, kq:], s.dR)
+    Gi = variant.innovation_moments(H, s, N)
+    C = np.einsum("mnk,pn->mkp", s.Pxt, H)
+    dtheta, fisher = variant.step(C, S_inv, Sie, Gi)
+    Pxt, moments = variant.corrected(s, A, K, N, Sie, H)
+    x = s.x + np.einsum("mnp,mp->mn", K, e)
+    Px = A @ s.Px @ np.swapaxes(A, 1, 2) + K @ s.R @ np.swapaxes(K, 1, 2)
+    new = s._replace(x=x, Px=Px, Pxt=Pxt, moments=moments)
+    return new, Update(dtheta, fisher, loglik, sign)
+
+
+def time_update(
+    s: State,
+    u: FloatArray,
+    F: FloatArray,
+    G: FloatArray,
+    B: FloatArray,
+    param_Q: MatrixParametrisation,
+    param_R: MatrixParametrisation,
+    Q_theta: FloatArray,
+    variant: ThirdMoments,
+) -> tuple[State, FloatArray]:
+    """Predict one step ahead with ``Q(theta[k|k])``; returns the state and ``Q``."""
+    kq = param_Q.n_parameters
+    Q, dQ = param_Q.evaluate(s.theta[:, :kq])
+    Px = F @ s.Px @ F.T + G @ Q @ G.T
+    R, dR = param_R.evaluate(s.theta[:, kq:])
+    new = State(
+        x=s.x @ F.T + u @ B.T,
+        Px=0.5 * (Px + np.swapaxes(Px, 1, 2)),
+        Pxt=F @ s.Pxt,
+        Pt=s.Pt + Q_theta,
+        moments=variant.predicted_moments(F, G, s.moments, s.Pt, dQ),
+        theta=s.theta,
+        R=R,
+        dR=np.asarray(dR),
+    )
+    return new, Q
+
+
+def _safeguard(Px: FloatArray, Pxt: FloatArray, Pt: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Linear coordinates: clip ``P_theta`` to PSD and keep the joint covariance PSD by
+    scaling ``P_xtheta`` when ``sigma_max(P_x^-1/2 P_xtheta P_theta^-1/2) > 0.99``."""
+    Pt = project_psd(Pt)
+    wx, vx = np.linalg.eigh(Px)
+    wt, vt = np.linalg.eigh(Pt)
+    inv_x = (vx / np.sqrt(np.maximum(wx, 1e-300))[:, None, :]) @ np.swapaxes(vx, 1, 2)
+    inv_t = (vt / np.sqrt(np.maximum(wt, 1e-300))[:, None, :]) @ np.swapaxes(vt, 1, 2)
+    rho = np.linalg.norm(inv_x @ Pxt @ inv_t, ord=2, axis=(1, 2))
+    factor = np.where(rho > 0.99, 0.99 / np.maximum(rho, 1e-300), 1.0)
+    return Pt, Pxt * factor[:, None, None]
+
+
+def _indefinite(matrices: FloatArray) -> BoolArray:
+    """Which matrices of a stack have an eigenvalue below -1e-9 of their largest diagonal."""
+    scale = np.abs(np.einsum("mii->mi", matrices)).max(axis=1, initial=0.0)
+    return np.asarray(min_eigenvalues(matrices) < -1e-9 * np.maximum(scale, 1e-300))
+
+
+class Checks(NamedTuple):
+    """What the divergence test needs besides the state."""
+
+    band: FloatArray  # (M,) PLAUSIBILITY_BAND x mean square of each run's data
+    linear: bool  # linear parametrisation: Q and R may lose definiteness
+
+
+def _diverged(
+    s: State, sign_S: FloatArray, Q: FloatArray, H: FloatArray, G: FloatArray, checks: Checks
+) -> BoolArray:
+    """Runs whose step went wrong (see the module docstring); cheap when none did."""
+    finite = np.asarray(np.isfinite(s.theta).all(axis=1) & np.isfinite(s.Pt).all(axis=(1, 2)))
+    finite &= np.isfinite(s.Px).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2))
+    finite &= np.isfinite(s.R).all(axis=(1, 2))
+    bad = np.asarray(~finite | (sign_S <= 0))
+
+    def clean(stack: FloatArray) -> FloatArray:
+        return np.asarray(np.where(finite[:, None, None], stack, 0.0))
+
+    bad |= _indefinite(clean(s.Pt))
+    if checks.linear:
+        bad |= _indefinite(clean(Q)) | _indefinite(clean(s.R))
+    bad |= _runaway(clean(Q), clean(s.R), H, G, checks.band)
+    return np.asarray(bad)
+
+
+def _runaway(
+    Q: FloatArray, R: FloatArray, H: FloatArray, G: FloatArray, band: FloatArray
+) -> BoolArray:
+    """Noise far larger than the data it would have produced (see PLAUSIBILITY_BAND)."""
+    h2 = float(np.linalg.norm(H, 2) ** 2) if H.size else 0.0
+    process = h2 * np.einsum("mii->m", G @ Q @ G.T)
+    return np.asarray((np.einsum("mii->m", R) > band) | (process > band))
+
+
+def _reason(
+    s: State, sign_S: float, Q: FloatArray, H: FloatArray, G: FloatArray, band: float
+) -> str:
+    """Why one run (unbatched arrays) was flagged by :func:`_diverged`."""
+    pieces = (s.theta, s.Pt, s.Px, Q, s.R)
+    if not all(np.all(np.isfinite(a)) for a in pieces):
+        return "NaN or infinite values"
+    if sign_S <= 0:
+        return "innovation covariance not positive definite"
+    for name, matrix in (("P_theta", s.Pt), ("Q(theta)", Q), ("R(theta)", s.R)):
+        if _indefinite(matrix[None])[0]:
+            smallest = float(min_eigenvalues(matrix[None])[0])
+            return f"{name} lost positive semidefiniteness (smallest eigenvalue {smallest:.3g})"
+    h2 = float(np.linalg.norm(H, 2) ** 2) if H.size else 0.0
+    for name, size in (
+        ("tr R(theta)", np.trace(s.R)),
+        ("||H||^2 tr(G Q G^T)", h2 * np.trace(G @ Q @ G.T)),
+    ):
+        if size > band:
+            return (
+                f"a runaway: {name} = {size:.3g} is more than {PLAUSIBILITY_BAND:.0e} times the "
+                f"mean square of the measurements ({band / PLAUSIBILITY_BAND:.3g})"
+            )
+    return "unknown"
+
+
+def _freeze(bad: BoolArray, new: State, old: State) -> State:
+    """Keep the previous values of the runs that just diverged (others move on)."""
+
+    def pick(a: FloatArray, b: FloatArray) -> FloatArray:
+        return np.where(bad.reshape(-1, *([1] * (a.ndim - 1))), b, a)
+
+    return State(*(pick(a, b) for a, b in zip(new, old, strict=True)))
+
+
+class RunOutput(NamedTuple):
+    theta: FloatArray
+    P_theta: FloatArray
+    score: FloatArray
+    loglik: FloatArray
+    diverged_at: np.ndarray[Any, np.dtype[np.int64]]
+    reasons: list[str]
+    trajectory_theta: FloatArray | None
+    trajectory_P: FloatArray | None
+    innovation_covariance: FloatArray
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Validated inputs of one batched recursion."""
+
+    model: LinearModel
+    z: FloatArray  # (M, N, p)
+    u: FloatArray  # (M, N, m)
+    param_Q: MatrixParametrisation
+    param_R: MatrixParametrisation
+    Q_theta: FloatArray
+    variant: ThirdMoments
+    linear: bool
+
+
+def initial_state(
+    problem: Problem,
+    theta0: FloatArray,
+    P_theta0: FloatArray,
+    x0: FloatArray,
+    P0: FloatArray,
+    P_xtheta0: FloatArray,
+) -> State:
+    runs = problem.z.shape[0]
+    n, k = problem.model.n_states, theta0.size
+    kq = problem.param_Q.n_parameters
+    theta = np.array(np.broadcast_to(theta0, (runs, k)))
+    R, dR = problem.param_R.evaluate(theta[:, kq:])
+    return State(
+        x=np.array(np.broadcast_to(x0, (runs, n)), dtype=np.float64),
+        Px=np.array(np.broadcast_to(P0, (runs, n, n))),
+        Pxt=np.array(np.broadcast_to(P_xtheta0, (runs, n, k))),
+        Pt=np.array(np.broadcast_to(P_theta0, (runs, k, k))),
+        moments=np.zeros((runs, k, n, n)),
+        theta=theta,
+        R=R,
+        dR=np.asarray(dR),
+    )
+
+
+def run_recursion(
+    problem: Problem,
+    state: State,
+    *,
+    freeze: bool = False,
+    keep_trajectory: bool = False,
+) -> RunOutput:
+    """The batched recursion over all samples (inputs validated).
+
+    With ``freeze`` theta and P_theta stay at their start and ``score`` sums
+    the increments (``P_theta0`` times the log-likelihood gradient).
+    """
+    model, z, u = problem.model, problem.z, problem.u
+    runs, n_samples, _ = z.shape
+    k = state.theta.shape[1]
+    kq = problem.param_Q.n_parameters
+    band = PLAUSIBILITY_BAND * np.maximum(np.einsum("mnp,mnp->m", z, z) / max(n_samples, 1), 1e-300)
+    checks = Checks(band, problem.linear)
+    score, loglik = np.zeros((runs, k)), np.zeros(runs)
+    diverged_at = np.full(runs, -1, dtype=np.int64)
+    reasons = [""] * runs
+    traj_theta = np.empty((runs, n_samples, k)) if keep_trajectory else None
+    traj_P = np.empty((runs, n_samples, k, k)) if keep_trajectory else None
+    S_last = np.full((runs, z.shape[2], z.shape[2]), np.nan)
+    for step in range(n_samples):
+        F, H, G, B, D = model.at(step)
+        with np.errstate(all="ignore"):  # overflow becomes a divergence flag, not a warning
+            updated, inc = measurement_update(
+                state, z[:, step], u[:, step], H, D, kq, problem.variant
+            )
+            if freeze:
+                score += inc.dtheta
+            else:
+                Pt = updated.Pt - inc.fisher
+                Pt = 0.5 * (Pt + np.swapaxes(Pt, 1, 2))
+                Pxt = updated.Pxt
+                if problem.linear:
+                    Pt, Pxt = _safeguard(updated.Px, Pxt, Pt)
+                updated = updated._replace(theta=updated.theta + inc.dtheta, Pt=Pt, Pxt=Pxt)
+            alive = diverged_at < 0
+            loglik += np.where(alive, inc.loglik, 0.0)
+            if keep_trajectory:
+                traj_theta[:, step] = np.where(alive[:, None], updated.theta, np.nan)  # type: ignore[index]
+                traj_P[:, step] = np.where(alive[:, None, None], updated.Pt, np.nan)  # type: ignore[index]
+            predicted, Q = time_update(
+                updated,
+                u[:, step],
+                F,
+                G,
+                B,
+                problem.param_Q,
+                problem.param_R,
+                problem.Q_theta,
+                problem.variant,
+            )
+            bad = _diverged(predicted, inc.sign, Q, H, G, checks) & alive
+        if np.any(bad):
+            for r in np.nonzero(bad)[0]:
+                diverged_at[r] = step
+                one = State(*(a[r] for a in predicted))
+                reasons[r] = _reason(one, float(inc.sign[r]), Q[r], H, G, float(band[r]))
+            predicted = _freeze(diverged_at >= 0, predicted, state)
+        if step == n_samples - 1:  # the innovation covariance of the last measurement
+            S_last = np.where(
+                (diverged_at < 0)[:, None, None], H @ state.Px @ H.T + state.R, S_last
+            )
+        state = predicted
+    return RunOutput(
+        state.theta, state.Pt, score, loglik, diverged_at, reasons, traj_theta, traj_P, S_last
+    )
