@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike
 from ._linalg import FloatArray, spectral_radius
 from ._model import LinearModel
 from ._validation import as_float_array, as_matrix, as_time_series
-from .exceptions import DimensionError, UnstableFilterError
+from .exceptions import DataError, DimensionError, UnstableFilterError
 
 __all__ = ["as_initial_state", "as_inputs", "check_filter_gain", "closed_loop_matrix"]
 
@@ -54,7 +54,7 @@ def as_initial_state(model: LinearModel, x0: ArrayLike | None, lead: tuple[int, 
         want = f"({model.n_states},)" + (f" or ({lead[0]}, {model.n_states})" if lead else "")
         raise DimensionError(f"x0 has shape {arr.shape} but should be {want}.")
     if not np.all(np.isfinite(arr)):
-        raise DimensionError("x0 contains NaN or infinite values.")
+        raise DataError("x0 contains NaN or infinite values; all entries must be finite.")
     return arr
 
 

@@ -16,6 +16,17 @@ from ._model import LinearModel
 from ._validation import as_covariance, as_float_array, check_count, data_scale
 from .exceptions import DataError, DimensionError
 
+__all__ = [
+    "CHUNK_ELEMENTS",
+    "AutocovarianceMap",
+    "check_lags",
+    "lagged_products",
+    "lagged_sums",
+    "sample_autocovariance",
+    "streamed_autocovariance",
+    "theoretical_autocovariance",
+]
+
 
 def check_lags(n_lags: object, name: str = "n_lags") -> int:
     """Validate a lag count (an integer >= 1)."""

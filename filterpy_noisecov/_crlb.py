@@ -12,6 +12,8 @@ from ._model import LinearModel, NoiseStructure, resolve_noise_structure
 from ._validation import as_covariance, check_count
 from .exceptions import ModelError
 
+__all__ = ["MAX_FREQUENCIES", "CramerRaoBound", "cramer_rao_bound"]
+
 #: Frequency grid used for long logs (the integrand is smooth and periodic).
 MAX_FREQUENCIES = 8192
 

@@ -19,6 +19,8 @@ from .estimators.threeom import estimate_threeom
 from .examples import PAPER_TABLE, seed_example
 from .exceptions import DivergenceWarning, IndefiniteEstimateWarning, ShortLogWarning
 
+__all__ = ["NOTES", "ROWS", "Row", "format_seed_table", "plot_slide17", "run_seed_experiment"]
+
 #: Each row: (label, paper row or None, estimator on (model, z, x0)).
 Row = tuple[str, str | None, Callable[[Any, np.ndarray, np.ndarray], NoiseCovEstimate]]
 
@@ -192,7 +194,8 @@ def plot_slide17(path: str | Path, *, n_runs: int = 200, rng: int = 2009) -> Pat
         with warnings.catch_warnings():  # the EKF learns nothing: that is the figure's point
             warnings.simplefilter("ignore", ShortLogWarning)
             est = estimate_threeom(ex.model, z, variant=variant, **common)
-        assert est.trajectory is not None
+        if est.trajectory is None:  # asked for with return_trajectory=True
+            raise RuntimeError("the 3-OM recursion returned no trajectory")
         q = np.exp(est.trajectory.theta[:, :, 0])
         ax.plot(steps, q[0], color=colour, alpha=0.35, lw=0.8)
         ax.plot(

@@ -38,7 +38,7 @@ from numpy.lib import format as npy_format
 
 from ._linalg import FloatArray
 from ._model import LinearModel
-from .exceptions import NoiseCovError
+from .exceptions import FileFormatError, NoiseCovError
 
 __all__ = [
     "MAX_DATA_BYTES",
@@ -80,10 +80,6 @@ _ZIP_METHODS = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)
 _READ_CHUNK = 1 << 24  # bytes per read() while filling an array's buffer
 # A CSV field that starts like a number (sign, point, digit) is never a header name.
 _NUMBER_START = re.compile(r"[+-]?\.?\d")
-
-
-class FileFormatError(NoiseCovError):
-    """A model or data file cannot be read or has the wrong content."""
 
 
 # --- model files ---------------------------------------------------------------------------

@@ -17,6 +17,19 @@ import scipy.linalg
 import scipy.signal
 from numpy.typing import NDArray
 
+__all__ = [
+    "ComplexArray",
+    "FloatArray",
+    "SchurForm",
+    "inverse_and_logdet",
+    "min_eigenvalues",
+    "project_psd",
+    "psd_factor",
+    "right_multiply",
+    "spectral_radius",
+    "symmetric_basis",
+]
+
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
 

@@ -11,7 +11,18 @@ from numpy.typing import ArrayLike
 
 from ._linalg import FloatArray, symmetric_basis
 from ._validation import as_float_array, as_matrix, readonly
-from .exceptions import DimensionError, ModelError
+from .exceptions import DataError, DimensionError, ModelError
+
+__all__ = [
+    "MAX_MODEL_ENTRY",
+    "CovarianceStructure",
+    "LinearModel",
+    "NoiseStructure",
+    "ResolvedStructure",
+    "StructureSpec",
+    "resolve_noise_structure",
+    "resolve_structure",
+]
 
 
 @dataclass(frozen=True, eq=False, init=False)
@@ -253,7 +264,7 @@ def _system_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | N
             f"(n_steps, {want})."
         )
     if not np.all(np.isfinite(arr)):
-        raise DimensionError(f"{name} contains NaN or infinite values.")
+        raise DataError(f"{name} contains NaN or infinite values; all entries must be finite.")
     return _in_range(arr, name)
 
 

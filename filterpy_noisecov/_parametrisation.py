@@ -21,6 +21,8 @@ from ._linalg import FloatArray
 from ._model import CovarianceStructure
 from .exceptions import CovarianceError, ModelError
 
+__all__ = ["START_FLOOR", "MatrixParametrisation", "Parametrisation"]
+
 Parametrisation = Literal["log", "linear"]
 
 #: Log coordinates start a singular guess from eigenvalues at least this share of the largest.

@@ -33,6 +33,8 @@ import scipy.optimize
 from ._linalg import FloatArray, project_psd
 from ._model import ResolvedStructure
 
+__all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "psd_constrained_lstsq"]
+
 
 class ConstrainedSolution(NamedTuple):
     """Solution of the PSD-constrained least squares for a batch of right-hand sides."""

@@ -11,6 +11,15 @@ import numpy as np
 
 from ._linalg import FloatArray
 
+__all__ = [
+    "BoolArray",
+    "CMEstimate",
+    "IdentifiabilityReport",
+    "NoiseCovEstimate",
+    "ThreeOMEstimate",
+    "Trajectory",
+]
+
 BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
 
 

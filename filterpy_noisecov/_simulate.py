@@ -13,6 +13,8 @@ from ._model import LinearModel
 from ._validation import as_covariance, check_count
 from .exceptions import DimensionError, ModelError
 
+__all__ = ["simulate"]
+
 
 @overload
 def simulate(

@@ -10,11 +10,27 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from ._linalg import FloatArray
 from .exceptions import CovarianceError, DataError, DimensionError, ModelError
 
-FloatArray = NDArray[np.float64]
+__all__ = [
+    "DATA_RANGE",
+    "SYMMETRY_RTOL",
+    "FloatArray",
+    "as_covariance",
+    "as_float_array",
+    "as_matrix",
+    "as_time_series",
+    "check_count",
+    "check_finite",
+    "check_informative",
+    "check_model",
+    "data_scale",
+    "readonly",
+]
+
 
 #: Relative tolerance used to decide that a matrix is symmetric.
 SYMMETRY_RTOL = 1e-9

@@ -13,6 +13,8 @@ from typing import Any
 
 from . import __version__
 
+__all__ = ["CLI_VOCABULARY_TEXT", "EPILOG", "build_parser", "main"]
+
 EPILOG = """examples:
   noisecov estimate model.json data.csv                 Q and R by the refined CM
   noisecov estimate model.npz data.npz --json est.json  also write the result as JSON

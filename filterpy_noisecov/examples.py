@@ -19,6 +19,8 @@ import numpy as np
 from ._linalg import FloatArray
 from ._model import LinearModel
 
+__all__ = ["PAPER_TABLE", "SeedExample", "seed_example"]
+
 
 @dataclass(frozen=True, eq=False)
 class SeedExample:

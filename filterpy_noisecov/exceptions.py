@@ -17,6 +17,7 @@ __all__ = [
     "DimensionError",
     "DivergenceError",
     "DivergenceWarning",
+    "FileFormatError",
     "IdentifiabilityError",
     "IndefiniteEstimateWarning",
     "ModelError",
@@ -30,6 +31,10 @@ __all__ = [
 
 class NoiseCovError(ValueError):
     """Base class of every error raised by filterpy_noisecov."""
+
+
+class FileFormatError(NoiseCovError):
+    """A model or data file of the command line cannot be read or has the wrong content."""
 
 
 class DimensionError(NoiseCovError):

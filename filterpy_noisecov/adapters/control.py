@@ -351,37 +351,8 @@ def estimate_statespace(
         sys, disturbance_inputs=disturbance_inputs, dt=dt, q_structure=q_structure
     )
     model = sm.model
-    y, u_all = _as_response(outputs, inputs, sys.ninputs)
-    u = None
-    if sm.control_indices:
-        if u_all is None:
-            raise DimensionError(
-                f"the system has {len(sm.control_indices)} known input(s) (not disturbances) but "
-                "inputs is None; pass them, time-first."
-            )
-        if u_all.ndim == 1:
-            u_all = u_all[:, None]
-        if u_all.shape[-1] == sys.ninputs and sys.ninputs != len(sm.control_indices):
-            u_all = u_all[:, list(sm.control_indices)]
-        u = u_all
-    g = len(sm.disturbance_indices)
-    if sm.continuous:
-        assert sm.noise_basis is not None
-        structure = NoiseStructure(
-            Q=CovarianceStructure.from_basis(sm.noise_basis[:-1], "Qc", offset=sm.noise_basis[-1]),
-            R=r_structure,
-        )
-        qc_structure = resolve_structure(q_structure, g, "Qc")
-        Qd0 = van_loan(
-            np.asarray(sys.A, dtype=float),
-            sys.B[:, list(sm.disturbance_indices)]
-            @ (np.eye(g) if Q0 is None else as_covariance(Q0, "Q0", g))
-            @ sys.B[:, list(sm.disturbance_indices)].T,
-            sm.dt,
-        )
-    else:
-        structure = NoiseStructure(Q=q_structure, R=r_structure)
-        Qd0 = np.eye(g) if Q0 is None else as_covariance(Q0, "Q0", g)
+    y, u = _known_inputs(sm, sys, outputs, inputs)
+    structure, Qd0, qc_structure = _structure_and_start(sm, sys, Q0, q_structure, r_structure)
     R0_arr = np.eye(model.n_outputs) if R0 is None else as_covariance(R0, "R0", model.n_outputs)
     start_x = None if x0 is None else np.asarray(x0, dtype=np.float64)
     if method == "threeom" and sm.continuous:
@@ -399,19 +370,14 @@ def estimate_statespace(
         options=options,
         vocabulary=STATESPACE_VOCABULARY,
     )
-    if sm.continuous:
-        # Q is the intensity; the sampled filter's covariance (with any floor) is sampled_Q
-        Qc = np.asarray(
-            project_psd(qc_structure.matrix(np.asarray(est.entries)[: qc_structure.n_parameters]))
-        )
 
-        def to_caller(Q_model: FloatArray) -> FloatArray:
-            return Qc
-
-    else:
-
-        def to_caller(Q_model: FloatArray) -> FloatArray:
+    def to_caller(Q_model: FloatArray) -> FloatArray:
+        """Disturbance coordinates; for a continuous system the intensity (the sampled
+        covariance the filter uses, floors included, is ``sampled_Q``)."""
+        if qc_structure is None:
             return Q_model
+        theta_q = np.asarray(est.entries)[: qc_structure.n_parameters]
+        return np.asarray(project_psd(qc_structure.matrix(theta_q)))
 
     report = tuning_report(
         model,
@@ -423,10 +389,8 @@ def estimate_statespace(
         x0=start_x,
         n_samples=y.shape[0],
     )
-    Q_out = report.Q
-    Q_model = report.Q if report.model_Q is None else report.model_Q
     return StateSpaceEstimate(
-        Q=Q_out,
+        Q=report.Q,
         R=report.R,
         filter_gain=report.filter_gain,
         predictor_gain=report.predictor_gain,
@@ -435,7 +399,45 @@ def estimate_statespace(
         model=model,
         control_indices=sm.control_indices,
         disturbance_indices=sm.disturbance_indices,
-        sampled_Q=Q_model,
+        sampled_Q=report.Q if report.model_Q is None else report.model_Q,
         _sys=sys,
         _continuous=sm.continuous,
     )
+
+
+def _known_inputs(
+    sm: StatespaceModel, sys: Any, outputs: Any, inputs: ArrayLike | None
+) -> tuple[FloatArray, FloatArray | None]:
+    """The outputs and, for systems with known inputs, those inputs (time-first)."""
+    y, u_all = _as_response(outputs, inputs, sys.ninputs)
+    if not sm.control_indices:
+        return y, None
+    if u_all is None:
+        raise DimensionError(
+            f"the system has {len(sm.control_indices)} known input(s) (not disturbances) but "
+            "inputs is None; pass them, time-first."
+        )
+    if u_all.ndim == 1:
+        u_all = u_all[:, None]
+    if u_all.shape[-1] == sys.ninputs and sys.ninputs != len(sm.control_indices):
+        u_all = u_all[:, list(sm.control_indices)]
+    return y, u_all
+
+
+def _structure_and_start(
+    sm: StatespaceModel,
+    sys: Any,
+    Q0: ArrayLike | None,
+    q_structure: StructureSpec,
+    r_structure: StructureSpec,
+) -> tuple[NoiseStructure, FloatArray, CovarianceStructure | None]:
+    """The sampled model's noise structure, its starting Q, and (continuous) the intensity's."""
+    g = len(sm.disturbance_indices)
+    Q0_arr = np.eye(g) if Q0 is None else as_covariance(Q0, "Q0", g)
+    if sm.noise_basis is None:  # discrete: Q in disturbance coordinates as it is
+        return NoiseStructure(Q=q_structure, R=r_structure), Q0_arr, None
+    basis = CovarianceStructure.from_basis(sm.noise_basis[:-1], "Qc", offset=sm.noise_basis[-1])
+    Bw = np.asarray(sys.B, dtype=float)[:, list(sm.disturbance_indices)]
+    Qd0 = van_loan(np.asarray(sys.A, dtype=float), Bw @ Q0_arr @ Bw.T, sm.dt)
+    qc_structure = resolve_structure(q_structure, g, "Qc")
+    return NoiseStructure(Q=basis, R=r_structure), Qd0, qc_structure

@@ -117,7 +117,7 @@ def _matrix_attr(kf: Any, name: str, shape: tuple[int, int]) -> FloatArray:
     if arr.shape != shape:
         raise DimensionError(f"kf.{name} has shape {arr.shape} but should be {shape}.")
     if not np.all(np.isfinite(arr)):
-        raise DimensionError(f"kf.{name} contains NaN or infinite values.")
+        raise DataError(f"kf.{name} contains NaN or infinite values; all entries must be finite.")
     return arr
 
 

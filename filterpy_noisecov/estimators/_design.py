@@ -31,6 +31,20 @@ from ..exceptions import (
     ModelError,
 )
 
+__all__ = [
+    "API_VOCABULARY",
+    "DEFAULT_RANK_RTOL",
+    "CMDesign",
+    "check_rank_rtol",
+    "cm_design",
+    "default_burn_in",
+    "default_n_lags",
+    "identifiability_report",
+    "identifiable_design",
+    "observability_index",
+    "unidentifiable_error",
+]
+
 #: Singular values below this fraction of the largest (column-scaled design) count as zero.
 DEFAULT_RANK_RTOL = 1e-9
 

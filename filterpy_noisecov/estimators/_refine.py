@@ -18,6 +18,15 @@ from ..exceptions import (
     NoiseCovError,
 )
 
+__all__ = [
+    "DEFAULT_MAX_ITERATIONS",
+    "DEFAULT_TOLERANCE",
+    "GAIN_MEMORY",
+    "check_refine",
+    "check_tolerance",
+    "refined",
+]
+
 #: Most estimation passes of a refined CM.
 DEFAULT_MAX_ITERATIONS = 5
 #: Refinement stops when no parameter moved by more than this many standard errors.

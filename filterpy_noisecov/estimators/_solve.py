@@ -40,6 +40,8 @@ from ._design import (
     cm_design,
 )
 
+__all__ = ["Constraint", "check_constraint", "cm_parameter_covariance", "solve_cm"]
+
 Constraint = Literal["psd", "none"]
 
 

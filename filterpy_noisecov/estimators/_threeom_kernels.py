@@ -15,6 +15,23 @@ from .._model import LinearModel
 from .._parametrisation import MatrixParametrisation
 from .._result import BoolArray
 
+__all__ = [
+    "PLAUSIBILITY_BAND",
+    "VARIANTS",
+    "Checks",
+    "NoMoments",
+    "Problem",
+    "RunOutput",
+    "SlideMoments",
+    "State",
+    "ThirdMoments",
+    "Update",
+    "initial_state",
+    "measurement_update",
+    "run_recursion",
+    "time_update",
+]
+
 #: A noise covariance more than this many times the data's mean square is a runaway.
 PLAUSIBILITY_BAND = 1e6
 
