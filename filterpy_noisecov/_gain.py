@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -374,26 +375,14 @@ def usable_filter(
     scale_q = max(float(w.max(initial=0.0)), q_scale or 0.0)
     if directions is None:
         directions = v[:, w <= Q_NULL_RTOL * scale_q] if w.size else np.zeros((model.n_noise, 0))
-
-    def build(lift: float) -> UsableFilter | None:
-        Q_lift = Q_psd + lift * directions @ directions.T
-        try:
-            gain = _dare_gain(model, Q_lift, R_use)
-        except ModelError:
-            return None
-        tau = _time_constant(model, gain)
-        used = directions if lift > 0 else directions[:, :0]
-        return UsableFilter(Q_lift, R_use, gain, floor, r_raised, lift, used, tau, limit)
-
-    plain = build(0.0)
+    lifts = _Lifts(model, Q_psd, R_use, directions, floor, r_raised, limit)
     if not directions.shape[1]:
-        if plain is None:
-            _dare_gain(model, Q_psd, R_use)  # raises the ModelError that explains why
-        return plain  # type: ignore[return-value]
+        _dare_gain(model, Q_psd, R_use)  # raises the ModelError that explains a failure
+        return lifts(0.0)  # type: ignore[return-value]
     start = 1e-6 * (scale_q if scale_q > 0 else float(np.abs(R_use).max()) or 1.0)
-    usable = plain
+    usable = lifts(0.0)
     if usable is None or not usable.margin_met:
-        usable = _smallest(build, lambda u: u.margin_met, start)
+        usable = _smallest(lifts, lambda u: u.margin_met, start)
         if usable is None:
             raise ModelError(
                 "no usable filter exists for this estimate: even with Q raised along its zero "
@@ -402,10 +391,35 @@ def usable_filter(
             )
     if consistent is not None and not consistent(usable.gain):
         better = _smallest(
-            build, lambda u: u.margin_met and consistent(u.gain), max(usable.q_lift, start)
+            lifts, lambda u: u.margin_met and consistent(u.gain), max(usable.q_lift, start)
         )
         usable = better if better is not None else usable
     return usable
+
+
+@dataclass(frozen=True, eq=False)
+class _Lifts:
+    """The usable filter of ``Q + lift V V^T`` for any lift (None without a stabilising gain)."""
+
+    model: LinearModel
+    Q: FloatArray
+    R: FloatArray
+    directions: FloatArray
+    floor: float
+    r_raised: bool
+    limit: float
+
+    def __call__(self, lift: float) -> UsableFilter | None:
+        Q_lift = self.Q + lift * self.directions @ self.directions.T
+        try:
+            gain = _dare_gain(self.model, Q_lift, self.R)
+        except ModelError:
+            return None
+        tau = _time_constant(self.model, gain)
+        used = self.directions if lift > 0 else self.directions[:, :0]
+        return UsableFilter(
+            Q_lift, self.R, gain, self.floor, self.r_raised, lift, used, tau, self.limit
+        )
 
 
 def _smallest(

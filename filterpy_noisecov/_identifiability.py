@@ -221,32 +221,54 @@ def candidate_fixes(
     of the null-space basis, so that fixing them removes every direction).
     """
     out: list[Candidate] = []
-    Qs, Rs = structure.Q, structure.R
     if more_lags is not None and more_lags > n_lags:
         out.append((Hint("more_lags", n_lags=more_lags), model, structure, more_lags))
-    if Qs.kind == "full" and Qs.size > 1:
-        diagonal_q = ResolvedStructure(CovarianceStructure.diagonal(Qs.size, "Q"), Rs)
-        out.append((Hint("diagonal", "Q"), model, diagonal_q, n_lags))
-    if Rs.kind == "full" and Rs.size > 1:
-        diagonal_r = ResolvedStructure(Qs, CovarianceStructure.diagonal(Rs.size, "R"))
-        out.append((Hint("diagonal", "R"), model, diagonal_r, n_lags))
-        if Qs.kind == "full" and Qs.size > 1:
-            both = ResolvedStructure(
-                CovarianceStructure.diagonal(Qs.size, "Q"),
-                CovarianceStructure.diagonal(Rs.size, "R"),
-            )
-            out.append((Hint("diagonal", "QR"), model, both, n_lags))
-    if Qs.kind in ("full", "diagonal") and Qs.size > 1 and not model.is_time_varying:
-        for dropped in range(Qs.size):
-            keep = [i for i in range(Qs.size) if i != dropped]
-            thinner = LinearModel(model.F, model.H, G=model.G[:, keep], B=model.B, D=model.D)
-            restricted = ResolvedStructure(_restricted_to_inputs(Qs, keep), Rs)
-            out.append((Hint("drop_inputs", "Q", (str(dropped),)), thinner, restricted, n_lags))
+    out += _diagonal_candidates(model, structure, n_lags)
+    out += _thinner_g_candidates(model, structure, n_lags)
+    Qs, Rs = structure.Q, structure.R
     if Rs.n_parameters and Qs.n_parameters:
         known_r = ResolvedStructure(Qs, _without(Rs, range(Rs.n_parameters)))
         out.append((Hint("known", "R"), model, known_r, n_lags))
     if report is not None and report.null_space.size:
         out += _fix_candidates(model, structure, report.null_space, n_lags)
+    return out
+
+
+def _diagonal_candidates(
+    model: LinearModel, structure: ResolvedStructure, n_lags: int
+) -> list[Candidate]:
+    """A diagonal Q, a diagonal R, and both, where the matrix is full now."""
+    Qs, Rs = structure.Q, structure.R
+    full_q = Qs.kind == "full" and Qs.size > 1
+    full_r = Rs.kind == "full" and Rs.size > 1
+    out: list[Candidate] = []
+    if full_q:
+        diagonal_q = ResolvedStructure(CovarianceStructure.diagonal(Qs.size, "Q"), Rs)
+        out.append((Hint("diagonal", "Q"), model, diagonal_q, n_lags))
+    if full_r:
+        diagonal_r = ResolvedStructure(Qs, CovarianceStructure.diagonal(Rs.size, "R"))
+        out.append((Hint("diagonal", "R"), model, diagonal_r, n_lags))
+    if full_q and full_r:
+        both = ResolvedStructure(
+            CovarianceStructure.diagonal(Qs.size, "Q"), CovarianceStructure.diagonal(Rs.size, "R")
+        )
+        out.append((Hint("diagonal", "QR"), model, both, n_lags))
+    return out
+
+
+def _thinner_g_candidates(
+    model: LinearModel, structure: ResolvedStructure, n_lags: int
+) -> list[Candidate]:
+    """The same model without one noise input (one column of G fewer)."""
+    Qs, Rs = structure.Q, structure.R
+    if Qs.kind not in ("full", "diagonal") or Qs.size < 2 or model.is_time_varying:
+        return []
+    out: list[Candidate] = []
+    for dropped in range(Qs.size):
+        keep = [i for i in range(Qs.size) if i != dropped]
+        thinner = LinearModel(model.F, model.H, G=model.G[:, keep], B=model.B, D=model.D)
+        restricted = ResolvedStructure(_restricted_to_inputs(Qs, keep), Rs)
+        out.append((Hint("drop_inputs", "Q", (str(dropped),)), thinner, restricted, n_lags))
     return out
 
 

@@ -200,19 +200,7 @@ def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
     if isinstance(zs, np.ndarray) and zs.dtype != object:
         arr = as_float_array(zs, name)
     else:
-        rows = []
-        for k, item in enumerate(zs):
-            if item is None or (
-                isinstance(item, np.ndarray)
-                and item.dtype == object
-                and any(v is None for v in item.ravel())
-            ):
-                raise DataError(
-                    f"{name}[{k}] is None (a missing measurement); missing steps are not supported "
-                    f"yet: tune on a gap-free stretch, e.g. {name}[:{k}]."
-                )
-            rows.append(np.asarray(item, dtype=np.float64).reshape(-1))
-        arr = np.array(rows, dtype=np.float64) if rows else np.zeros((0, dim))
+        arr = _rows(zs, dim, name)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[:, :, 0]
     if arr.ndim == 1 and dim == 1:
@@ -229,6 +217,25 @@ def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
             "supported yet."
         )
     return arr
+
+
+def _rows(items: Any, dim: int, name: str) -> FloatArray:
+    """A list of measurements (columns, rows, scalars) as an ``(N, dim)`` float array."""
+    if isinstance(items, (str, bytes, dict)) or not hasattr(items, "__iter__"):
+        return as_float_array(items, name)
+    rows = []
+    for k, item in enumerate(items):
+        if item is None:
+            raise DataError(
+                f"{name}[{k}] is None (a missing measurement); missing steps are not supported "
+                f"yet: tune on a gap-free stretch, e.g. {name}[:{k}]."
+            )
+        rows.append(as_float_array(item, f"{name}[{k}]").reshape(-1))
+    if not rows:
+        return np.zeros((0, dim))
+    if len({r.size for r in rows}) > 1:
+        raise DimensionError(f"{name} mixes measurements of different sizes; each needs {dim}.")
+    return np.array(rows, dtype=np.float64)
 
 
 def _to_filter_q(fm: FilterModel, Qw: FloatArray) -> FloatArray:

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import scipy.linalg
 
 from .._arguments import closed_loop_matrix
+from .._batching import Batch
 from .._gain import burn_in_for
 from .._linalg import FloatArray, min_eigenvalues, project_psd
 from .._model import LinearModel, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
-from .._result import CMEstimate
+from .._result import BoolArray, CMEstimate
 from .._uncertainty import (
     BARTLETT_DECAY,
     BARTLETT_MAX_TAIL,
@@ -64,6 +65,16 @@ def _snap_to_cone(theta: FloatArray, structure: ResolvedStructure) -> FloatArray
     return theta
 
 
+class _Solution(NamedTuple):
+    """The least-squares answer of every run, in scaled units."""
+
+    theta: FloatArray
+    theta_unconstrained: FloatArray
+    min_eigenvalues: FloatArray
+    active: BoolArray
+    converged: BoolArray
+
+
 def solve_cm(
     design: CMDesign,
     autocovariance: FloatArray,
@@ -82,19 +93,64 @@ def solve_cm(
     given autocovariances are scaled the same way.
     """
     check_constraint(constraint)
-    single = autocovariance.ndim == 3
-    C = autocovariance[None] if single else autocovariance
+    batch = Batch.of(autocovariance, base_ndim=3)
+    C = batch.runs
     extra = data_scale(np.sqrt(np.abs(C)))  # given autocovariances near the ends of float64
     if extra != 1.0:
         C, scale2 = C / extra**2, scale2 * extra**2
-    original, design = design, _scaled_design(design, 1.0 / scale2)
-    n_runs = C.shape[0]
-    rhs = (C - design.offset).reshape(n_runs, -1)
-    A = design.matrix
+    scaled = _scaled_design(design, 1.0 / scale2)
+    rhs = (C - scaled.offset).reshape(C.shape[0], -1)
+    sol = _least_squares(scaled, rhs, constraint)
+    n_used = n_samples - burn_in
+    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2)
+    structure = scaled.structure
+    Q, R = structure.split(sol.theta)
+    Q_u, R_u = structure.split(sol.theta_unconstrained)
+    fitted = (sol.theta @ scaled.matrix.T).reshape(C.shape) + scaled.offset
+
+    def pick(array: np.ndarray[Any, np.dtype[Any]], power: int = 0) -> Any:
+        """One run (or all) in the caller's units: ``power`` factors of scale2."""
+        for _ in range(power):
+            array = array * scale2
+        return batch.pick(array)
+
+    return CMEstimate(
+        Q=pick(Q, 1),
+        R=pick(R, 1),
+        method="cm",
+        variant=str(options.get("gain", "given filter gain")),
+        options=options,
+        parameter_names=structure.names,
+        theta=pick(sol.theta, 1),
+        n_samples=n_samples,
+        entry_names=structure.names,
+        entries=pick(sol.theta, 1),
+        parameter_covariance=pick(covariance, 2),
+        on_boundary=pick(on_boundary),
+        notes=notes,
+        Q_unconstrained=pick(Q_u, 1),
+        R_unconstrained=pick(R_u, 1),
+        min_eigenvalues=pick(sol.min_eigenvalues, 1),
+        constraint_active=pick(sol.active),
+        converged=pick(sol.converged),
+        n_used=n_used,
+        burn_in=burn_in,
+        n_lags=design.n_lags,
+        filter_gain=design.filter_gain,
+        sample_autocovariance=pick(C, 1),
+        fitted_autocovariance=pick(fitted, 1),
+        identifiability=design.identifiability,
+        structure=design.structure,
+    )
+
+
+def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) -> _Solution:
+    """Unconstrained solution of every run, then the PSD-constrained one where it is indefinite."""
+    A, structure = design.matrix, design.structure
+    n_runs = rhs.shape[0]
     col = np.linalg.norm(A, axis=0)
     q_fac, r_fac = np.linalg.qr(A / col)
     theta_u = scipy.linalg.solve_triangular(r_fac, q_fac.T @ rhs.T).T / col
-    structure = design.structure
     Q_u, R_u = structure.split(theta_u)
     mins = np.stack([min_eigenvalues(Q_u), min_eigenvalues(R_u)], axis=-1)
     scale = np.stack(
@@ -122,28 +178,24 @@ def solve_cm(
             f"{mins[:, 1].min():.3g}); use constraint='psd' for covariances a filter can use.",
             IndefiniteEstimateWarning,
         )
-    Q, R = structure.split(theta)
-    fitted = (theta @ A.T).reshape(C.shape) + design.offset
     active = indefinite if constraint == "psd" else np.zeros(n_runs, dtype=bool)
-    n_used = n_samples - burn_in
-    covariance, notes = _parameter_covariance(design, theta, n_used)
+    return _Solution(theta, theta_u, mins, active, converged)
+
+
+def _uncertainty(
+    design: CMDesign, sol: _Solution, n_used: int, scale2: float
+) -> tuple[FloatArray, BoolArray, tuple[str, ...]]:
+    """Parameter covariance, boundary flags and notes; the short-log and boundary warnings."""
+    structure = design.structure
+    covariance, notes = _parameter_covariance(design, sol.theta, n_used)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
-    zero_counts = _boundary_counts(structure, Q, R, se) * active[:, None]
+    Q, R = structure.split(sol.theta)
+    zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
     on_boundary = np.any(zero_counts > 0, axis=1)
     warn_boundary(on_boundary, zero_counts, _se_text(structure, se * scale2, on_boundary))
-    boundary_params = _boundary_parameters(structure, theta, on_boundary)
-    relative = relative_standard_errors(structure, theta, se)
+    boundary_params = _boundary_parameters(structure, sol.theta, on_boundary)
+    relative = relative_standard_errors(structure, sol.theta, se)
     warn_short_log(structure.names, relative, boundary_params, n_used)
-
-    def pick(
-        array: np.ndarray[Any, np.dtype[Any]], power: int = 0
-    ) -> np.ndarray[Any, np.dtype[Any]]:
-        """One run (or all) in the caller's units: ``power`` factors of scale2."""
-        out = array
-        for _ in range(power):
-            out = out * scale2
-        return out[0] if single else out
-
     with np.errstate(over="ignore"):
         overflow = not np.all(np.isfinite(covariance * scale2 * scale2))
     if overflow and np.all(np.isfinite(covariance)):  # parameter variances beyond float64
@@ -152,35 +204,7 @@ def solve_cm(
             "standard errors are not available: the parameter covariance at this scale of the "
             "data is beyond float64 (rescale the data's units)",
         )
-
-    return CMEstimate(
-        Q=pick(Q, 1),
-        R=pick(R, 1),
-        method="cm",
-        variant=str(options.get("gain", "given filter gain")),
-        options=options,
-        parameter_names=structure.names,
-        theta=pick(theta, 1),
-        n_samples=n_samples,
-        entry_names=structure.names,
-        entries=pick(theta, 1),
-        parameter_covariance=pick(covariance, 2),
-        on_boundary=pick(on_boundary),
-        notes=notes,
-        Q_unconstrained=pick(Q_u, 1),
-        R_unconstrained=pick(R_u, 1),
-        min_eigenvalues=pick(mins, 1),
-        constraint_active=pick(active),
-        converged=pick(converged),
-        n_used=n_used,
-        burn_in=burn_in,
-        n_lags=design.n_lags,
-        filter_gain=design.filter_gain,
-        sample_autocovariance=pick(C, 1),
-        fitted_autocovariance=pick(fitted, 1),
-        identifiability=design.identifiability,
-        structure=original.structure,
-    )
+    return covariance, on_boundary, notes
 
 
 def _scaled_design(design: CMDesign, factor: float) -> CMDesign:

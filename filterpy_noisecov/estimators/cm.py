@@ -225,61 +225,14 @@ def _warn_capped_burn_in(closed: FloatArray, burn: int) -> None:
 def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     """The correlation method's entry function (see :func:`estimate_cm`)."""
     check_model(model)
-    model.require_discrete("the correlation method")
-    model.require_time_invariant("the correlation method")
-    model.require_noise_inputs("the correlation method")
+    for need in (model.require_discrete, model.require_time_invariant, model.require_noise_inputs):
+        need("the correlation method")
     o = options
     z = as_time_series(data.measurements, "measurements", model.n_outputs, channel_name="n_outputs")
-    n_samples = z.shape[-2]
-    start_gain, gain_source, notes = resolve_gain(model, o.filter_gain, o.Q0, o.R0, n_samples)
+    start_gain, gain_source, notes = resolve_gain(model, o.filter_gain, o.Q0, o.R0, z.shape[-2])
     check_informative(z, "measurements")
-    u = as_inputs(model, data.inputs, z)
-    start = as_initial_state(model, data.x0, z.shape[:-2])
-    _check_start(model, z, u, start)
-    scale = data_scale(z)
-    if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
-        z, u, start = z / scale, u / scale, start / scale
-    lags = default_n_lags(model) if o.n_lags is None else check_lags(o.n_lags)
-    fixed_burn = None if o.burn_in is None else check_count(o.burn_in, "burn_in", minimum=0)
-    check_constraint(o.constraint)
-    refining = check_refine(o.refine, z.ndim == 3)
-    max_iterations = check_count(o.max_iterations, "max_iterations")
-    tolerance = check_tolerance(o.tolerance)
-    recorded = {
-        "n_lags": lags,
-        "constraint": o.constraint,
-        "rank_rtol": float(o.rank_rtol),
-        "x0_given": data.x0 is not None,
-        "inputs_given": data.inputs is not None,
-        "refine": refining,
-        "max_iterations": max_iterations,
-        "tolerance": tolerance,
-    }
-
-    def one_pass(L: FloatArray, source: str) -> CMEstimate:
-        closed = closed_loop_matrix(model, L)
-        burn = burn_in_for(closed, n_samples) if fixed_burn is None else fixed_burn
-        if fixed_burn is None:
-            _warn_capped_burn_in(closed, burn)
-        if n_samples - burn < 2 * lags:
-            raise DataError(
-                f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so "
-                f"{n_samples - burn} innovations remain but n_lags = {lags} needs at least "
-                f"{2 * lags}; use a longer log or fewer lags."
-            )
-        design = identifiable_design(model, L, lags, o.structure, o.rank_rtol)
-        C_hat = streamed_autocovariance(model, z, L, u, start, lags, burn)
-        used = recorded | {
-            "gain": source,
-            "burn_in": burn,
-            "structure_Q": design.structure.Q.kind,
-            "structure_R": design.structure.R.kind,
-        }
-        return solve_cm(
-            design, C_hat, o.constraint, used, n_samples=n_samples, burn_in=burn, scale2=scale**2
-        )
-
-    if not refining:
+    one_pass = _Pass.of(model, data, z, o)
+    if not one_pass.refining:
         est = one_pass(start_gain, gain_source)
         if o.filter_gain is None and z.ndim == 2:
             notes += (
@@ -293,6 +246,8 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
             as_covariance(o.Q0, "Q0", model.n_noise),
             as_covariance(o.R0, "R0", model.n_outputs),
         )
+    max_iterations = one_pass.recorded["max_iterations"]  # checked with the other options
+    tolerance = one_pass.recorded["tolerance"]
     return refined(
         model,
         one_pass,
@@ -303,6 +258,79 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         tolerance,
         start_covariances,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _Pass:
+    """One CM pass for a given gain, on data checked (and scaled) once."""
+
+    model: LinearModel
+    z: FloatArray
+    u: FloatArray
+    start: FloatArray
+    scale: float
+    lags: int
+    fixed_burn: int | None
+    options: CMOptions
+    refining: bool
+    recorded: dict[str, Any]
+
+    @classmethod
+    def of(cls, model: LinearModel, data: Data, z: FloatArray, o: CMOptions) -> _Pass:
+        """Check the inputs and the options, and scale data near the ends of float64."""
+        u = as_inputs(model, data.inputs, z)
+        start = as_initial_state(model, data.x0, z.shape[:-2])
+        _check_start(model, z, u, start)
+        scale = data_scale(z)
+        if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
+            z, u, start = z / scale, u / scale, start / scale
+        lags = default_n_lags(model) if o.n_lags is None else check_lags(o.n_lags)
+        fixed_burn = None if o.burn_in is None else check_count(o.burn_in, "burn_in", minimum=0)
+        check_constraint(o.constraint)
+        refining = check_refine(o.refine, z.ndim == 3)
+        recorded = {
+            "n_lags": lags,
+            "constraint": o.constraint,
+            "rank_rtol": float(o.rank_rtol),
+            "x0_given": data.x0 is not None,
+            "inputs_given": data.inputs is not None,
+            "refine": refining,
+            "max_iterations": check_count(o.max_iterations, "max_iterations"),
+            "tolerance": check_tolerance(o.tolerance),
+        }
+        return cls(model, z, u, start, scale, lags, fixed_burn, o, refining, recorded)
+
+    def __call__(self, L: FloatArray, source: str) -> CMEstimate:
+        """The estimate with filter gain ``L`` (``source`` says where it came from)."""
+        model, n_samples, lags = self.model, self.z.shape[-2], self.lags
+        closed = closed_loop_matrix(model, L)
+        burn = burn_in_for(closed, n_samples) if self.fixed_burn is None else self.fixed_burn
+        if self.fixed_burn is None:
+            _warn_capped_burn_in(closed, burn)
+        if n_samples - burn < 2 * lags:
+            raise DataError(
+                f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so "
+                f"{n_samples - burn} innovations remain but n_lags = {lags} needs at least "
+                f"{2 * lags}; use a longer log or fewer lags."
+            )
+        o = self.options
+        design = identifiable_design(model, L, lags, o.structure, o.rank_rtol)
+        C_hat = streamed_autocovariance(model, self.z, L, self.u, self.start, lags, burn)
+        used = self.recorded | {
+            "gain": source,
+            "burn_in": burn,
+            "structure_Q": design.structure.Q.kind,
+            "structure_R": design.structure.R.kind,
+        }
+        return solve_cm(
+            design,
+            C_hat,
+            o.constraint,
+            used,
+            n_samples=n_samples,
+            burn_in=burn,
+            scale2=self.scale**2,
+        )
 
 
 @documented(CMOptions)
