@@ -24,6 +24,7 @@ method) and problems without an interior (fixed entries making Q singular).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -31,7 +32,7 @@ import scipy.linalg
 import scipy.optimize
 
 from ._linalg import FloatArray, project_psd
-from ._model import ResolvedStructure
+from ._model import CovarianceStructure, ResolvedStructure
 
 __all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "psd_constrained_lstsq"]
 
@@ -67,6 +68,72 @@ def _bounds(structure: ResolvedStructure) -> FloatArray | None:
     return np.asarray(lower)
 
 
+@dataclass(frozen=True, eq=False)
+class _Barrier:
+    """The log-barrier problem of one run in column-scaled coordinates ``phi = theta * scale``."""
+
+    A: FloatArray
+    rhs: FloatArray
+    scale: FloatArray
+    parts: tuple[tuple[CovarianceStructure, slice], ...]
+
+    @classmethod
+    def of(cls, design: FloatArray, rhs: FloatArray, structure: ResolvedStructure) -> _Barrier:
+        k_q = structure.Q.n_parameters
+        parts = tuple(
+            (s, sl)
+            for s, sl in ((structure.Q, slice(0, k_q)), (structure.R, slice(k_q, None)))
+            if s.n_parameters
+        )
+        scale = np.linalg.norm(design, axis=0)
+        return cls(design / scale, rhs, scale, parts)
+
+    def matrices(self, phi: FloatArray) -> list[FloatArray]:
+        theta = phi / self.scale
+        return [s.matrix(theta[sl]) for s, sl in self.parts]
+
+    def objective(self, phi: FloatArray, mu: float) -> float:
+        """``1/2 ||A phi - b||^2 - mu sum log det M_i`` (inf outside the cone)."""
+        try:
+            chol = [np.linalg.cholesky(m) for m in self.matrices(phi)]
+        except np.linalg.LinAlgError:
+            return float(np.inf)
+        r = self.A @ phi - self.rhs
+        logdet = sum(2.0 * np.sum(np.log(np.diag(c))) for c in chol)
+        return float(0.5 * r @ r - mu * logdet)
+
+    def start(self, theta_start: FloatArray) -> FloatArray | None:
+        """A strictly feasible start: the PSD projection plus a small multiple of I."""
+        theta0 = theta_start.copy()
+        for s, sl in self.parts:
+            M = project_psd(s.matrix(theta_start[sl]))
+            lift = 1e-3 * max(float(np.trace(M)) / s.size, 1e-12)
+            theta0[sl] = s.parameters(M + lift * np.eye(s.size))
+        phi = theta0 * self.scale
+        return phi if np.isfinite(self.objective(phi, 1.0)) else None
+
+    def newton(self, phi: FloatArray, mu: float) -> FloatArray:
+        """Minimise the barrier problem for one ``mu`` (damped Newton, backtracking)."""
+        AtA = self.A.T @ self.A
+        for _ in range(50):
+            grad = self.A.T @ (self.A @ phi - self.rhs)
+            hess = AtA.copy()
+            for (s, sl), M in zip(self.parts, self.matrices(phi), strict=True):
+                T = np.linalg.inv(M) @ (s.basis / self.scale[sl][:, None, None])  # M^-1 E_i
+                grad[sl] -= mu * np.einsum("kaa->k", T)
+                hess[sl, sl] += mu * np.einsum("iab,jba->ij", T, T)
+            step = -np.linalg.solve(hess, grad)
+            decrement = float(-grad @ step)
+            base = self.objective(phi, mu)
+            if decrement <= 1e-14 * (1.0 + abs(base)):
+                break
+            t = 1.0
+            while self.objective(phi + t * step, mu) > base - 0.25 * t * decrement and t > 1e-12:
+                t *= 0.5
+            phi = phi + t * step
+        return phi
+
+
 def _barrier_solve(
     design: FloatArray, rhs: FloatArray, structure: ResolvedStructure, theta_start: FloatArray
 ) -> FloatArray | None:
@@ -77,71 +144,20 @@ def _barrier_solve(
     feasible start exists (e.g. fixed entries that make Q singular), so the caller
     can fall back to ADMM.
     """
-    parts = [
-        (structure.Q, slice(0, structure.Q.n_parameters)),
-        (structure.R, slice(structure.Q.n_parameters, None)),
-    ]
-    parts = [(s, sl) for s, sl in parts if s.n_parameters]
-    scale = np.linalg.norm(design, axis=0)
-    A = design / scale
-
-    def matrices(phi: FloatArray) -> list[FloatArray]:
-        theta = phi / scale
-        return [s.matrix(theta[sl]) for s, sl in parts]
-
-    def factors(mats: list[FloatArray]) -> list[FloatArray] | None:
-        try:
-            return [np.asarray(np.linalg.cholesky(m), dtype=np.float64) for m in mats]
-        except np.linalg.LinAlgError:
-            return None
-
-    # strictly feasible start: the PSD projection plus a small multiple of the identity
-    theta0 = theta_start.copy()
-    for s, sl in parts:
-        M = project_psd(s.matrix(theta_start[sl]))
-        lift = 1e-3 * max(float(np.trace(M)) / s.size, 1e-12)
-        theta0[sl] = s.parameters(M + lift * np.eye(s.size))
-    phi = theta0 * scale
-    if factors(matrices(phi)) is None:
+    problem = _Barrier.of(design, rhs, structure)
+    phi = problem.start(theta_start)
+    if phi is None:
         return None
-    cone_dim = sum(s.size for s, _ in parts)
-    basis_scaled = [s.basis / scale[sl][:, None, None] for s, sl in parts]
-
-    def objective(phi: FloatArray, mu: float) -> float:
-        mats = matrices(phi)
-        chol = factors(mats)
-        if chol is None:
-            return np.inf
-        r = A @ phi - rhs
-        logdet = sum(2.0 * np.sum(np.log(np.diag(c))) for c in chol)
-        return float(0.5 * r @ r - mu * logdet)
-
-    r0 = A @ phi - rhs
+    cone_dim = sum(s.size for s, _ in problem.parts)
+    r0 = problem.A @ phi - rhs
     mu = max(float(0.5 * r0 @ r0), 1e-300) / cone_dim
-    AtA = A.T @ A
     target = 1e-13 * (1.0 + float(rhs @ rhs))
-    for _ in range(60):  # outer (mu) iterations
-        for _ in range(50):  # Newton on the barrier problem
-            mats = matrices(phi)
-            grad = A.T @ (A @ phi - rhs)
-            hess = AtA.copy()
-            for (_, sl), basis, M in zip(parts, basis_scaled, mats, strict=True):
-                Minv = np.linalg.inv(M)
-                T = Minv @ basis  # M^-1 E_i
-                grad[sl] -= mu * np.einsum("kaa->k", T)
-                hess[sl, sl] += mu * np.einsum("iab,jba->ij", T, T)
-            step = -np.linalg.solve(hess, grad)
-            decrement = float(-grad @ step)
-            if decrement <= 1e-14 * (1.0 + abs(objective(phi, mu))):
-                break
-            t, base = 1.0, objective(phi, mu)
-            while objective(phi + t * step, mu) > base - 0.25 * t * decrement and t > 1e-12:
-                t *= 0.5
-            phi = phi + t * step
+    for _ in range(60):  # outer (mu) iterations along the central path
+        phi = problem.newton(phi, mu)
         if mu * cone_dim <= target:
             break
         mu *= 0.1
-    return np.asarray(phi / scale)
+    return np.asarray(phi / problem.scale)
 
 
 def psd_constrained_lstsq(
