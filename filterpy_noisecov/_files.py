@@ -38,6 +38,7 @@ from numpy.lib import format as npy_format
 
 from ._linalg import FloatArray
 from ._model import LinearModel
+from ._validation import short_repr
 from .exceptions import FileFormatError, NoiseCovError
 
 __all__ = [
@@ -149,7 +150,7 @@ def _check_model_keys(p: Path, names: list[str]) -> list[str]:
     unknown = sorted(set(names) - set(MODEL_KEYS))
     if unknown:
         raise FileFormatError(
-            f"{p}: unknown key(s) {_short(unknown, 200)}; allowed: {list(MODEL_KEYS)}."
+            f"{p}: unknown key(s) {short_repr(unknown, 200)}; allowed: {list(MODEL_KEYS)}."
         )
     if "F" not in names or "H" not in names:
         raise FileFormatError(f"{p} must define F and H.")
@@ -179,7 +180,7 @@ def _read_json_object(p: Path, size: int) -> dict[str, Any]:
         raw = json.loads(text, parse_int=float, object_pairs_hook=_unique_keys)
     except _DuplicateKeyError as exc:
         raise FileFormatError(
-            f"{p}: key {_short(exc.key)} appears twice in one JSON object (JSON readers "
+            f"{p}: key {short_repr(exc.key)} appears twice in one JSON object (JSON readers "
             "silently keep the last); keep only one."
         ) from exc
     except RecursionError as exc:
@@ -491,7 +492,7 @@ class _CsvLayout:
             column = next(i for i, x in enumerate(row) if math.isinf(x))
             raise FileFormatError(
                 f"{self.path}: line {number}, column {column + 1}: "
-                f"{_short(fields[column].strip())} is {row[column]}; samples must be finite "
+                f"{short_repr(fields[column].strip())} is {row[column]}; samples must be finite "
                 "(a number beyond +-1.8e308, such as 1e400, overflows to inf): fix or remove "
                 "the sample."
             )
@@ -511,7 +512,7 @@ class _CsvLayout:
             else ""
         )
         return FileFormatError(
-            f"{where}: {_short(token)} is not a number{hint}; write decimal numbers such as "
+            f"{where}: {short_repr(token)} is not a number{hint}; write decimal numbers such as "
             "1.5, -2e-3 or nan."
         )
 
@@ -659,7 +660,7 @@ def _read_npy_header(handle: IO[bytes], where: str) -> tuple[tuple[int, ...], bo
         ) from exc
     if any(isinstance(n, bool) or n < 0 for n in shape):  # the header parser allows both
         raise FileFormatError(
-            f"{where} has a damaged NPY header (shape {_short(shape)}); save the array again "
+            f"{where} has a damaged NPY header (shape {short_repr(shape)}); save the array again "
             "with numpy.save."
         )
     return shape, fortran_order, dtype
@@ -671,7 +672,7 @@ def _check_dtype(dtype: np.dtype[Any], where: str) -> None:
         problem = "holds Python objects (dtype object), which cannot be read without pickle"
         fix = "save a plain numeric array (this reader never unpickles, since that can run code)"
     elif dtype.names is not None:
-        problem = f"is a structured array with fields {_short(list(dtype.names), 80)}"
+        problem = f"is a structured array with fields {short_repr(list(dtype.names), 80)}"
         fix = "save one plain numeric array, e.g. numpy.column_stack of the fields"
     elif dtype.kind == "c":
         problem = f"holds complex numbers ({dtype})"
@@ -809,18 +810,12 @@ def _describe(value: object) -> str:
     if isinstance(value, bool):
         return f"the boolean {'true' if value else 'false'}"
     if isinstance(value, str):
-        return f"the string {_short(value)}"
+        return f"the string {short_repr(value)}"
     if isinstance(value, dict):
-        return f"an object with keys {_short(list(value))}"
+        return f"an object with keys {short_repr(list(value))}"
     if isinstance(value, list):
         return "a list"
     return "a number"
-
-
-def _short(value: object, limit: int = 40) -> str:
-    """``repr(value)``, cut to ``limit`` characters so a hostile file cannot flood a message."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _first_line(exc: BaseException) -> str:

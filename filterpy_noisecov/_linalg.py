@@ -18,9 +18,11 @@ import scipy.signal
 from numpy.typing import NDArray
 
 __all__ = [
+    "BOUNDARY_RTOL",
     "ComplexArray",
     "FloatArray",
     "SchurForm",
+    "boundary_mask",
     "inverse_and_logdet",
     "min_eigenvalues",
     "project_psd",
@@ -32,6 +34,9 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
+
+#: Eigenvalues below this fraction of the matrix's scale count as zero (the PSD boundary).
+BOUNDARY_RTOL = 1e-8
 
 
 def symmetric_basis(size: int) -> tuple[FloatArray, tuple[tuple[int, int], ...]]:
@@ -208,3 +213,15 @@ class SchurForm:
             signal = np.concatenate([y0[..., i : i + 1], forcing[..., :-1]], axis=-1)
             Y[..., :, i] = scipy.signal.lfilter([1.0], [1.0, -T[i, i]], signal, axis=-1)
         return np.asarray(right_multiply(Y, U.T).real, dtype=np.float64)
+
+
+def boundary_mask(matrices: FloatArray, scale: FloatArray) -> FloatArray:
+    """Eigenvalues (``(..., m)``, ascending) at the PSD boundary and the eigenvectors.
+
+    Returns a boolean ``(..., m)`` mask of the eigenvalues below
+    :data:`BOUNDARY_RTOL` times ``scale`` (per matrix: the larger of its
+    largest eigenvalue and the standard errors of its entries).
+    """
+    eigval = np.linalg.eigvalsh(0.5 * (matrices + np.swapaxes(matrices, -1, -2)))
+    top = np.maximum(eigval[..., -1:] if eigval.shape[-1] else 0.0, scale[..., None])
+    return np.asarray(eigval <= BOUNDARY_RTOL * top)

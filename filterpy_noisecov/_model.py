@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._linalg import FloatArray, symmetric_basis
-from ._validation import as_float_array, as_matrix, readonly
+from ._validation import as_float_array, as_matrix, readonly, short_repr
 from .exceptions import DataError, DimensionError, ModelError
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "NoiseStructure",
     "ResolvedStructure",
     "StructureSpec",
+    "check_model",
     "resolve_noise_structure",
     "resolve_structure",
 ]
@@ -574,4 +575,13 @@ class ResolvedStructure:
         return ResolvedStructure(
             replace(self.Q, offset=readonly(self.Q.offset * factor)),
             replace(self.R, offset=readonly(self.R.offset * factor)),
+        )
+
+
+def check_model(model: object) -> None:
+    """Refuse anything that is not a :class:`~filterpy_noisecov.LinearModel`."""
+    if not isinstance(model, LinearModel):
+        raise ModelError(
+            f"model must be a LinearModel, got {type(model).__name__} ({short_repr(model)}); build "
+            "one with LinearModel(F, H, G=..., B=..., D=...)."
         )

@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ._linalg import FloatArray
+from ._linalg import FloatArray, boundary_mask
 
 __all__ = [
     "BoolArray",
@@ -230,8 +230,6 @@ class NoiseCovEstimate:
         dict
             ``{"Q": (g, d_q) array, "R": (p, d_r) array}`` (``d = 0``: none).
         """
-        from ._uncertainty import boundary_mask
-
         if self.batched and run is None:
             raise ValueError("pass run=... for a batched estimate.")
         Q = self.Q if run is None else self.Q[run]

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._linalg import FloatArray
-from .exceptions import CovarianceError, DataError, DimensionError, ModelError
+from .exceptions import CovarianceError, DataError, DimensionError
 
 __all__ = [
     "DATA_RANGE",
@@ -26,9 +26,9 @@ __all__ = [
     "check_count",
     "check_finite",
     "check_informative",
-    "check_model",
     "data_scale",
     "readonly",
+    "short_repr",
 ]
 
 
@@ -48,7 +48,7 @@ def as_float_array(value: ArrayLike, name: str) -> FloatArray:
         raise DimensionError(f"{name} is None; expected a numeric array.")
     if isinstance(value, (str, bytes, dict, set, frozenset)):
         raise DimensionError(
-            f"{name} is a {type(value).__name__} ({_short(value)}); expected a numeric array "
+            f"{name} is a {type(value).__name__} ({short_repr(value)}); expected a numeric array "
             "(numbers, or nested lists of numbers)."
         )
     if isinstance(value, np.ma.MaskedArray):
@@ -97,7 +97,8 @@ def _holds_none(raw: np.ndarray) -> bool:
     return any(item is None for item in raw.ravel())
 
 
-def _short(value: object, limit: int = 40) -> str:
+def short_repr(value: object, limit: int = 40) -> str:
+    """``repr(value)``, cut to ``limit`` characters so a hostile input cannot flood a message."""
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -268,17 +269,6 @@ def data_scale(z: FloatArray) -> float:
             "estimates back by its square."
         )
     return float(2.0 ** np.round(np.log2(rms)))
-
-
-def check_model(model: object) -> None:
-    """Refuse anything that is not a :class:`~filterpy_noisecov.LinearModel`."""
-    from ._model import LinearModel
-
-    if not isinstance(model, LinearModel):
-        raise ModelError(
-            f"model must be a LinearModel, got {type(model).__name__} ({_short(model)}); build "
-            "one with LinearModel(F, H, G=..., B=..., D=...)."
-        )
 
 
 def check_count(value: object, name: str, *, minimum: int = 1, hint: str = "") -> int:

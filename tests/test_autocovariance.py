@@ -86,8 +86,8 @@ def test_sample_converges_to_theoretical_autocovariance():
 def test_streamed_autocovariance_equals_the_direct_one(monkeypatch, burn_in):
     """Chunked filtering (state carried over, lag products across chunk edges) gives the
     same autocovariances as filtering the whole log at once."""
-    import filterpy_noisecov._autocovariance as ac
-    from filterpy_noisecov._innovations import fixed_gain_innovations
+    from filterpy_noisecov.testing.internals import autocovariance_module as ac
+    from filterpy_noisecov.testing.internals import fixed_gain_innovations
 
     model = LinearModel([[0.8, 0.3], [-0.2, 0.6]], [[1.0, 0.0], [0.5, 1.0]], B=[[1.0], [0.0]])
     rng = np.random.default_rng(0)

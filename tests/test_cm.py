@@ -26,9 +26,9 @@ from filterpy_noisecov import (
     steady_state_gain,
     theoretical_autocovariance,
 )
-from filterpy_noisecov._linalg import project_psd
 from filterpy_noisecov.estimators.cm import cm_design
 from filterpy_noisecov.testing import strategies as nst
+from filterpy_noisecov.testing.internals import project_psd
 
 from .helpers import expect_warnings, readonly_copy
 

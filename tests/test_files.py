@@ -21,8 +21,9 @@ from numpy.lib import format as npy_format
 
 from filterpy_noisecov import LinearModel
 from filterpy_noisecov import _files as files
-from filterpy_noisecov._files import FileFormatError, read_data, read_model
 from filterpy_noisecov.cli import build_parser, main
+from filterpy_noisecov.exceptions import FileFormatError
+from filterpy_noisecov.testing.internals import read_data, read_model
 
 PLAIN = {"F": [[0.9]], "H": [[1.0]]}
 WITH_INPUT = {"F": [[0.9]], "H": [[1.0]], "B": [[1.0]]}

@@ -4,7 +4,7 @@ import scipy.linalg
 from hypothesis import given
 from hypothesis import strategies as st
 
-from filterpy_noisecov._linalg import SchurForm, project_psd, psd_factor, symmetric_basis
+from filterpy_noisecov.testing.internals import SchurForm, project_psd, psd_factor, symmetric_basis
 from filterpy_noisecov.testing.strategies import build_stable_matrix
 
 

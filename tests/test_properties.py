@@ -29,10 +29,10 @@ from filterpy_noisecov import (
     steady_state_gain,
     tune,
 )
-from filterpy_noisecov._linalg import project_psd
 from filterpy_noisecov.estimators.cm import cm_design
 from filterpy_noisecov.testing import strategies as nst
 from filterpy_noisecov.testing.checks import check_estimator
+from filterpy_noisecov.testing.internals import project_psd
 
 from . import properties as P
 

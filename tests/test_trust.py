@@ -31,8 +31,8 @@ from filterpy_noisecov import (
     steady_state_gain,
     tune,
 )
-from filterpy_noisecov._identifiability import rank_test
 from filterpy_noisecov.cli import main
+from filterpy_noisecov.testing.internals import rank_test
 
 from .helpers import expect_warnings
 

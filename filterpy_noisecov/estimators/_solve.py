@@ -11,17 +11,11 @@ import scipy.linalg
 from .._arguments import closed_loop_matrix
 from .._batching import Batch
 from .._gain import burn_in_for
-from .._linalg import FloatArray, min_eigenvalues, project_psd
+from .._linalg import FloatArray, boundary_mask, min_eigenvalues, project_psd
 from .._model import LinearModel, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
 from .._result import BoolArray, CMEstimate
 from .._uncertainty import (
-    BARTLETT_DECAY,
-    BARTLETT_MAX_TAIL,
-    BARTLETT_MAX_WORK,
-    bartlett_parameter_covariance,
-    bartlett_work,
-    boundary_mask,
     relative_standard_errors,
     warn_boundary,
     warn_short_log,
@@ -35,6 +29,13 @@ from ..exceptions import (
     DimensionError,
     IndefiniteEstimateWarning,
     ModelError,
+)
+from ._bartlett import (
+    BARTLETT_DECAY,
+    BARTLETT_MAX_TAIL,
+    BARTLETT_MAX_WORK,
+    bartlett_parameter_covariance,
+    bartlett_work,
 )
 from ._design import (
     CMDesign,

@@ -30,7 +30,7 @@ from .._arguments import as_initial_state, as_inputs, check_filter_gain, closed_
 from .._autocovariance import check_lags, streamed_autocovariance
 from .._gain import burn_in_for, transient_left, usable_filter
 from .._linalg import FloatArray
-from .._model import LinearModel
+from .._model import LinearModel, check_model
 from .._result import CMEstimate
 from .._validation import (
     as_covariance,
@@ -38,7 +38,6 @@ from .._validation import (
     as_time_series,
     check_count,
     check_informative,
-    check_model,
     data_scale,
 )
 from .._warnings import warn

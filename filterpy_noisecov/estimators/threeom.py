@@ -52,17 +52,22 @@ from numpy.typing import ArrayLike
 from .._arguments import as_initial_state, as_inputs
 from .._batching import Batch
 from .._gain import usable_filter
-from .._linalg import FloatArray
-from .._model import LinearModel, NoiseStructure, ResolvedStructure, resolve_noise_structure
+from .._linalg import FloatArray, boundary_mask
+from .._model import (
+    LinearModel,
+    NoiseStructure,
+    ResolvedStructure,
+    check_model,
+    resolve_noise_structure,
+)
 from .._parametrisation import MatrixParametrisation, Parametrisation
 from .._result import BoolArray, ThreeOMEstimate, Trajectory
-from .._uncertainty import boundary_mask, relative_standard_errors, warn_short_log
+from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import (
     as_covariance,
     as_matrix,
     as_time_series,
     check_informative,
-    check_model,
     data_scale,
 )
 from .._warnings import warn

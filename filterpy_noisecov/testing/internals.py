@@ -1,0 +1,29 @@
+"""The internals the project's tests reach for, in one documented place.
+
+These are implementation details (kernels, oracles, file readers) exposed so
+that tests need no private imports; unlike the package's top-level API they
+carry no stability promise.
+"""
+
+from __future__ import annotations
+
+from .. import _autocovariance as autocovariance_module
+from .._autocovariance import lagged_products, streamed_autocovariance
+from .._files import read_data, read_model
+from .._identifiability import rank_test
+from .._innovations import fixed_gain_innovations
+from .._linalg import SchurForm, project_psd, psd_factor, symmetric_basis
+
+__all__ = [
+    "SchurForm",
+    "autocovariance_module",
+    "fixed_gain_innovations",
+    "lagged_products",
+    "project_psd",
+    "psd_factor",
+    "rank_test",
+    "read_data",
+    "read_model",
+    "streamed_autocovariance",
+    "symmetric_basis",
+]
