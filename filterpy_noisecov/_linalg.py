@@ -120,9 +120,13 @@ def inverse_and_logdet(matrices: FloatArray) -> tuple[FloatArray, FloatArray, Fl
         c, d = matrices[..., 1, 0], matrices[..., 1, 1]
         det = a * d - b * c
         inv = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
-    else:
+    else:  # a singular (or non-finite) matrix gets a NaN inverse and sign 0, not an exception
         sign, logdet = np.linalg.slogdet(matrices)
-        return np.asarray(np.linalg.inv(matrices)), np.asarray(logdet), np.asarray(sign)
+        regular = (sign != 0) & np.isfinite(logdet)
+        eye = np.broadcast_to(np.eye(size), matrices.shape)
+        inv = np.linalg.inv(np.where(regular[..., None, None], matrices, eye))
+        inv = np.where(regular[..., None, None], inv, np.nan)
+        return np.asarray(inv), np.asarray(logdet), np.asarray(np.where(regular, sign, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         logdet = np.log(np.abs(det))
     return np.asarray(inv), np.asarray(logdet), np.asarray(np.sign(det))

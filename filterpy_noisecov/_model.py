@@ -402,7 +402,14 @@ class CovarianceStructure:
         basis = basis_all[keep]
         names = tuple(f"{symbol}[{pairs[k][0]},{pairs[k][1]}]" for k in keep)
         offset = np.where(free, 0.0, arr)
-        return cls(readonly(basis), readonly(offset), names, "known entries")
+        # Nothing fixed, or only zero off-diagonals: the full or diagonal structure under
+        # another name (its PSD projection stays inside, so the estimate is snapped exactly).
+        kind = "known entries"
+        if free.all():
+            kind = "full"
+        elif np.array_equal(free, np.eye(len(arr), dtype=bool)) and not np.any(offset):
+            kind = "diagonal"
+        return cls(readonly(basis), readonly(offset), names, kind)
 
     @classmethod
     def from_basis(

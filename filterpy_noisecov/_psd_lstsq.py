@@ -31,7 +31,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from ._linalg import FloatArray, project_psd
+from ._linalg import FloatArray, min_eigenvalues, project_psd
 from ._model import CovarianceStructure, ResolvedStructure
 
 __all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "psd_constrained_lstsq"]
@@ -103,14 +103,9 @@ class _Barrier:
         return float(0.5 * r @ r - mu * logdet)
 
     def start(self, theta_start: FloatArray) -> FloatArray | None:
-        """A strictly feasible start: the PSD projection plus a small multiple of I."""
-        theta0 = theta_start.copy()
-        for s, sl in self.parts:
-            M = project_psd(s.matrix(theta_start[sl]))
-            lift = 1e-3 * max(float(np.trace(M)) / s.size, 1e-12)
-            theta0[sl] = s.parameters(M + lift * np.eye(s.size))
-        phi = theta0 * self.scale
-        return phi if np.isfinite(self.objective(phi, 1.0)) else None
+        """A strictly feasible start (see :func:`_interior`), scaled."""
+        theta0 = _interior(self.parts, theta_start)
+        return None if theta0 is None else theta0 * self.scale
 
     def newton(self, phi: FloatArray, mu: float) -> FloatArray:
         """Minimise the barrier problem for one ``mu`` (damped Newton, backtracking)."""
@@ -122,7 +117,10 @@ class _Barrier:
                 T = np.linalg.inv(M) @ (s.basis / self.scale[sl][:, None, None])  # M^-1 E_i
                 grad[sl] -= mu * np.einsum("kaa->k", T)
                 hess[sl, sl] += mu * np.einsum("iab,jba->ij", T, T)
-            step = -np.linalg.solve(hess, grad)
+            try:
+                step = -np.linalg.solve(hess, grad)
+            except np.linalg.LinAlgError:  # near the boundary at tiny mu: phi is as good as it gets
+                break
             decrement = float(-grad @ step)
             base = self.objective(phi, mu)
             if decrement <= 1e-14 * (1.0 + abs(base)):
@@ -132,6 +130,73 @@ class _Barrier:
                 t *= 0.5
             phi = phi + t * step
         return phi
+
+
+def _positive_definite(matrices: list[FloatArray]) -> bool:
+    try:
+        for m in matrices:
+            np.linalg.cholesky(m)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def _interior(
+    parts: tuple[tuple[CovarianceStructure, slice], ...], theta_start: FloatArray
+) -> FloatArray | None:
+    """A point with every ``M(theta)`` positive definite, or ``None`` if none is found.
+
+    First the PSD projection of the start lifted by a small multiple of I (close to the
+    optimum when every entry is free); with fixed entries that may leave the cone, so
+    then points on the way to a "centre" whose free diagonal entries dominate the fixed
+    entries and whose free off-diagonals are zero. No interior at all (fixed entries
+    that make ``M`` singular) gives ``None``.
+    """
+    near, centre = theta_start.copy(), theta_start.copy()
+    for s, sl in parts:
+        M = project_psd(s.matrix(theta_start[sl]))
+        level = max(float(np.trace(M)) / s.size, s.size * float(np.abs(s.offset).max()), 1e-12)
+        near[sl] = s.parameters(M + 1e-3 * level * np.eye(s.size))
+        centre[sl] = s.parameters(s.offset + level * np.eye(s.size))
+    for weight in (1.0, 0.5, 0.1, 0.0):
+        theta = weight * near + (1.0 - weight) * centre
+        if _positive_definite([s.matrix(theta[sl]) for s, sl in parts]):
+            return np.asarray(theta)
+    return None
+
+
+def _into_cone(
+    theta: FloatArray, structure: ResolvedStructure, theta_start: FloatArray
+) -> FloatArray:
+    """Pull ADMM's answer (feasible to its tolerance only) onto the PSD cone.
+
+    Along the segment to an interior point, to the last point where every
+    eigenvalue is >= 0 (bisection; the step is of the order of ADMM's tolerance).
+    Without an interior point the answer is returned as it is.
+    """
+    k_q = structure.Q.n_parameters
+    parts = tuple(
+        (s, sl)
+        for s, sl in ((structure.Q, slice(0, k_q)), (structure.R, slice(k_q, None)))
+        if s.n_parameters
+    )
+    out = theta.copy()
+    for run in range(theta.shape[0]):
+
+        def psd(candidate: FloatArray) -> bool:
+            return all(float(min_eigenvalues(s.matrix(candidate[sl]))) >= 0 for s, sl in parts)
+
+        if psd(theta[run]):
+            continue
+        inside = _interior(parts, theta_start[run])
+        if inside is None:
+            continue
+        low, high = 0.0, 1.0  # psd at low, not at high
+        for _ in range(60):
+            mid = 0.5 * (low + high)
+            low, high = (mid, high) if psd(inside + mid * (theta[run] - inside)) else (low, mid)
+        out[run] = inside + low * (theta[run] - inside)
+    return np.asarray(out)
 
 
 def _barrier_solve(
@@ -201,6 +266,7 @@ def psd_constrained_lstsq(
         if all(b is not None for b in barrier):
             return ConstrainedSolution(np.array(barrier), np.ones(n_runs, dtype=bool), 0)
     solution = _admm(design, rhs, structure, theta_start, rtol, max_iter)
+    solution = solution._replace(theta=_into_cone(solution.theta, structure, theta_start))
     if k > BARRIER_MAX_PARAMETERS and not np.all(solution.converged):
         theta, converged = solution.theta.copy(), solution.converged.copy()
         for run in np.nonzero(~converged)[0]:  # slow but sure for the runs ADMM left behind
@@ -228,8 +294,8 @@ def _admm(
     k_q = structure.Q.n_parameters
     # Constraint operator: phi (scaled theta) -> [vec Q part; vec R part].
     L = np.zeros((g * g + p * p, k))
-    L[: g * g, :k_q] = structure.Q.basis.reshape(k_q, -1).T
-    L[g * g :, k_q:] = structure.R.basis.reshape(k - k_q, -1).T
+    L[: g * g, :k_q] = structure.Q.basis.reshape(k_q, g * g).T
+    L[g * g :, k_q:] = structure.R.basis.reshape(k - k_q, p * p).T
     L = L / scale_cols
     offset = np.concatenate([structure.Q.offset.ravel(), structure.R.offset.ravel()])
     op_norm = float(np.sqrt(np.linalg.eigvalsh(L.T @ L)[-1])) or 1.0  # ||L||_2, k x k work

@@ -413,9 +413,10 @@ def run_recursion(
                 reasons[r] = _reason(one, float(inc.sign[r]), Q[r], H, G, float(band[r]))
             predicted = _freeze(diverged_at >= 0, predicted, state)
         if step == n_samples - 1:  # the innovation covariance of the last measurement
-            S_last = np.where(
-                (diverged_at < 0)[:, None, None], H @ state.Px @ H.T + state.R, S_last
-            )
+            with np.errstate(all="ignore"):  # a diverged run's NaN stays NaN, silently
+                S_last = np.where(
+                    (diverged_at < 0)[:, None, None], H @ state.Px @ H.T + state.R, S_last
+                )
         state = predicted
     return RunOutput(
         state.theta, state.Pt, score, loglik, diverged_at, reasons, traj_theta, traj_P, S_last

@@ -1,0 +1,132 @@
+"""Cases the fuzz survey (tests/test_fuzz.py, FUZZ_SURVEY=1) found, each kept as a regression.
+
+Every one of them used to end in a numpy traceback, a RuntimeWarning or a covariance
+that is not PSD; each must now give a valid answer or a documented error.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+from scipy.signal import lfilter
+
+from filterpy_noisecov import (
+    CovarianceStructure,
+    DivergenceError,
+    LinearModel,
+    NoiseStructure,
+    estimate,
+    tune,
+)
+from filterpy_noisecov.cli import main
+
+
+def _assert_psd(M: np.ndarray, label: str) -> None:
+    scale = float(np.abs(M).max())
+    smallest = float(np.linalg.eigvalsh(M)[0])
+    assert smallest >= -1e-12 * scale, f"{label}: smallest eigenvalue {smallest:.3g}, scale {scale}"
+
+
+def _rotation_case(seed: int = 1267) -> tuple[LinearModel, np.ndarray]:
+    F = np.array([[0.417, 0.681], [-0.681, 0.417]])
+    H = np.array([[-0.21, -0.73]])
+    rng = np.random.default_rng(seed)
+    z = lfilter([1.0], [1.0, -0.99], rng.standard_normal((38, 1)), axis=0)
+    return LinearModel(F, H), z + rng.standard_normal((1, 1))
+
+
+def test_fixed_diagonal_with_fixed_r_leaves_no_r_parameter_for_admm():
+    """Every R entry fixed: the PSD solver's R block has no parameter (was a reshape error)."""
+    model, z = _rotation_case()
+    structure = NoiseStructure(Q=np.array([[0.67, np.nan], [np.nan, 1.61]]), R=[[1.06]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # short log, boundary: expected and tested elsewhere
+        result = estimate(model, z, Q0=np.eye(2), R0=np.eye(1), structure=structure)
+    _assert_psd(result.Q, "Q")
+    assert result.Q[0, 0] == 0.67 and result.Q[1, 1] == 1.61 and result.R[0, 0] == 1.06
+
+
+def test_fixed_diagonal_estimate_is_psd_not_just_within_solver_tolerance():
+    """Fixed diagonal, free off-diagonal at the boundary |Q10| = sqrt(Q00 Q11): the answer
+    must be on the PSD side (was -1.2e-9 relative, ADMM's tolerance)."""
+    model, z = _rotation_case()
+    structure = NoiseStructure(Q=np.array([[0.67, np.nan], [np.nan, 1.61]]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = estimate(model, z, Q0=np.eye(2), R0=np.eye(1), structure=structure)
+    _assert_psd(result.Q, "Q")
+    assert abs(result.Q[1, 0]) == pytest.approx(np.sqrt(0.67 * 1.61), rel=1e-6)  # on the boundary
+
+
+def test_an_all_nan_pattern_is_the_full_structure():
+    """An all-free NaN pattern is snapped onto the cone like "full" (R was -2.7e-10 < 0)."""
+    assert CovarianceStructure.known_entries(np.full((2, 2), np.nan), "R").kind == "full"
+    assert CovarianceStructure.known_entries([[np.nan, 0], [0, np.nan]], "R").kind == "diagonal"
+    assert CovarianceStructure.known_entries([[np.nan, 1], [1, np.nan]], "R").kind != "diagonal"
+    F = np.array([[0.645, -0.208, 0.227], [0.098, -0.11, 0.316], [-0.1, -0.122, 0.63]])
+    H = np.eye(2, 3)
+    z = np.random.default_rng(0).standard_normal((30, 2))
+    L = np.array([[0.570777, 0.0321189], [0.0321189, 0.534818], [0.0782298, 0.131381]])
+    q_known = np.array([[1.88, np.nan, np.nan], [np.nan, 1.65, 0.0], [np.nan, 0.0, np.nan]])
+    structure = NoiseStructure(Q=q_known, R=np.full((2, 2), np.nan))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = estimate(LinearModel(F, H), z, filter_gain=L, structure=structure)
+    _assert_psd(result.Q, "Q")
+    _assert_psd(result.R, "R")
+
+
+def test_barrier_method_stops_cleanly_when_newton_system_becomes_singular(tmp_path, capsys):
+    """An unstable 4-state model, diagonal Q at zero in three directions (was LinAlgError)."""
+    F = np.array(
+        [
+            [1.289, 0.238, 2.85, -2.211],
+            [-0.554, -0.72, 2.803, -2.303],
+            [-2.125, -1.534, -0.673, -1.917],
+            [0.636, -0.946, 0.744, -0.049],
+        ]
+    )
+    H = np.array([[-0.62, 0.5, 0.21, -0.27], [1.69, -2.07, -0.4, 0.7]])
+    np.savez(tmp_path / "model.npz", F=F, H=H)
+    rng = np.random.default_rng(65535)
+    z = lfilter([1.0], [1.0, -0.99], rng.standard_normal((62, 2)), axis=0)
+    np.savetxt(tmp_path / "data.csv", z + rng.standard_normal((1, 2)), delimiter=",")
+    argv = ["estimate", str(tmp_path / "model.npz"), str(tmp_path / "data.csv")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main([*argv, "--q-structure", "diagonal", "--json", str(tmp_path / "o.json")]) == 0
+    assert "ON THE BOUNDARY" in capsys.readouterr().out
+
+
+def test_singular_innovation_covariance_in_threeom_is_a_divergence(tmp_path, capsys):
+    """3-OM with three outputs and H = F: a singular S is a DivergenceError (was LinAlgError)."""
+    F = np.array([[-1.08, 0.07, -0.42], [0.05, 1.17, 0.47], [-0.9, 0.46, 0.41]])
+    kf = KalmanFilter(dim_x=3, dim_z=3)
+    kf.F, kf.H, kf.B = F, F.copy(), F[:, :1].copy()
+    rng = np.random.default_rng(14709)
+    zs, us = rng.standard_normal((121, 3)), rng.standard_normal((121, 1))
+    with pytest.raises(DivergenceError, match="diverged at sample"):
+        tune(kf, zs, us=us, method="threeom")
+    np.savez(tmp_path / "model.npz", F=[[1.5]], H=[[1.0], [0.0], [0.0]])
+    rng = np.random.default_rng(358)
+    z = lfilter([1.0], [1.0, -0.9], rng.standard_normal((156, 3)), axis=0)
+    np.savetxt(tmp_path / "data.csv", z + rng.standard_normal((156, 3)), delimiter=",")
+    argv = ["estimate", str(tmp_path / "model.npz"), str(tmp_path / "data.csv")]
+    assert main([*argv, "--method", "threeom"]) == 2
+    assert "diverged at sample" in capsys.readouterr().err
+
+
+def test_a_diverged_threeom_run_raises_no_runtime_warning():
+    """A measurement channel no state reaches (H row of zeros): NaN stays silent."""
+    kf = KalmanFilter(dim_x=2, dim_z=3)
+    kf.H = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    rng = np.random.default_rng(0)
+    zs = lfilter([1.0], [1.0, -0.9], rng.standard_normal((30, 3)), axis=0)
+    zs = zs + rng.standard_normal((30, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(DivergenceError):
+            tune(kf, zs, method="threeom")
