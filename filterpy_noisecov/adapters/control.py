@@ -29,10 +29,10 @@ from .._model import (
     resolve_structure,
 )
 from .._result import NoiseCovEstimate, _freeze
-from .._tuning import TuningReport, tuning_report
+from .._tuning import TuningReport
 from .._validation import as_covariance
 from ..exceptions import DimensionError, ModelError
-from ._common import run_for_tuning
+from ._common import TuningJob
 
 __all__ = [
     "STATESPACE_VOCABULARY",
@@ -357,19 +357,10 @@ def estimate_statespace(
     start_x = None if x0 is None else np.asarray(x0, dtype=np.float64)
     if method == "threeom" and sm.continuous:
         raise ModelError("method='threeom' needs a discrete system; sample it first.")
-    est = run_for_tuning(
-        model,
-        y,
-        method,
-        Q0=Qd0,
-        R0=R0_arr,
-        structure=structure,
-        inputs=u,
-        x0=start_x,
-        P0=None,
-        options=options,
-        vocabulary=STATESPACE_VOCABULARY,
+    job = TuningJob(
+        model, y, method, Qd0, R0_arr, structure, u, start_x, None, options, STATESPACE_VOCABULARY
     )
+    est = job.estimate()
 
     def to_caller(Q_model: FloatArray) -> FloatArray:
         """Disturbance coordinates; for a continuous system the intensity (the sampled
@@ -379,16 +370,7 @@ def estimate_statespace(
         theta_q = np.asarray(est.entries)[: qc_structure.n_parameters]
         return np.asarray(project_psd(qc_structure.matrix(theta_q)))
 
-    report = tuning_report(
-        model,
-        y,
-        est,
-        (Qd0, R0_arr),
-        to_caller=to_caller,
-        inputs=u,
-        x0=start_x,
-        n_samples=y.shape[0],
-    )
+    report = job.report(est, to_caller)
     return StateSpaceEstimate(
         Q=report.Q,
         R=report.R,

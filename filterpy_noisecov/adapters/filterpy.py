@@ -27,7 +27,7 @@ from ..estimators.cm import (
     estimate_cm_from_autocovariance,
 )
 from ..exceptions import DataError, DimensionError, IdentifiabilityError, ModelError
-from ._common import reworded, run_for_tuning
+from ._common import TuningJob, reworded
 
 QStructure = Literal["full", "diagonal", "scale", "factor"]
 
@@ -407,35 +407,16 @@ def tune(
         if fm.noise_input.shape[1] != model.n_states or named in ("scale", "factor")
         else Q_old
     )
+    job = TuningJob(
+        model, z, method, Qw_old, R_old, structure, u, x0, P0, options, FILTER_VOCABULARY
+    )
     try:
-        estimate = run_for_tuning(
-            model,
-            z,
-            method,
-            Q0=Qw_old,
-            R0=R_old,
-            structure=structure,
-            inputs=u,
-            x0=x0,
-            P0=P0,
-            options=options,
-            vocabulary=FILTER_VOCABULARY,
-        )
+        estimate = job.estimate()
     except IdentifiabilityError as exc:
         extra = _filter_candidates(kf, exc, q_structure, r_structure)
         raise reworded(exc, FILTER_VOCABULARY, extra) from exc
-    entries = np.asarray(estimate.entries)
-    report = tuning_report(
-        model,
-        z,
-        estimate,
-        (Qw_old, R_old),
-        to_caller=lambda Qw: _to_filter_q(fm, Qw),
-        inputs=u,
-        x0=x0,
-        n_samples=z.shape[0],
-        q_scale=float(entries[0]) if fm.q_scale_basis else None,
-    )
+    q_scale = float(np.asarray(estimate.entries)[0]) if fm.q_scale_basis else None
+    report = job.report(estimate, lambda Qw: _to_filter_q(fm, Qw), q_scale)
     tuned = copy.deepcopy(kf)
     apply_tuning(tuned, report)
     return Tuned(tuned, report)
