@@ -7,6 +7,7 @@ arrays, ``C[j] = E[e[k+j] e[k]^T]``, filter-form versus predictor-form gains).
 
 from __future__ import annotations
 
+from . import exceptions
 from ._autocovariance import sample_autocovariance, theoretical_autocovariance
 from ._crlb import cramer_rao_bound
 from ._estimate import METHODS, estimate
@@ -32,57 +33,24 @@ from .estimators.cm import (
     estimate_cm_from_autocovariance,
 )
 from .estimators.threeom import estimate_threeom
-from .exceptions import (
-    BoundaryWarning,
-    ConvergenceWarning,
-    CovarianceError,
-    DataError,
-    DimensionError,
-    DivergenceError,
-    DivergenceWarning,
-    FileFormatError,
-    IdentifiabilityError,
-    IndefiniteEstimateWarning,
-    ModelError,
-    NoiseCovError,
-    NoiseCovWarning,
-    ShortLogWarning,
-    TuningWarning,
-    UnstableFilterError,
-)
+from .exceptions import *  # noqa: F403 - the exception classes, listed once there
 
 __version__ = "0.1.0"
 
 __all__ = [
     "METHODS",
-    "BoundaryWarning",
     "CMEstimate",
-    "ConvergenceWarning",
-    "CovarianceError",
     "CovarianceStructure",
-    "DataError",
-    "DimensionError",
-    "DivergenceError",
-    "DivergenceWarning",
-    "FileFormatError",
-    "IdentifiabilityError",
     "IdentifiabilityReport",
-    "IndefiniteEstimateWarning",
     "LinearModel",
-    "ModelError",
-    "NoiseCovError",
     "NoiseCovEstimate",
-    "NoiseCovWarning",
     "NoiseStructure",
-    "ShortLogWarning",
     "StateSpaceEstimate",
     "SteadyStateGain",
     "ThreeOMEstimate",
     "Trajectory",
     "Tuned",
     "TuningReport",
-    "TuningWarning",
-    "UnstableFilterError",
     "__version__",
     "apply_tuning",
     "cm_parameter_covariance",
@@ -102,3 +70,4 @@ __all__ = [
     "tune",
     "tune_from_innovations",
 ]
+__all__ += exceptions.__all__

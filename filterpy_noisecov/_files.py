@@ -112,7 +112,7 @@ def read_model(path: str | Path) -> tuple[LinearModel, dict[str, FloatArray]]:
     Raises
     ------
     FileFormatError
-        With a one-line message for any problem with the file.
+        With a one-line message naming the key or the entry at fault.
 
     Examples
     --------
@@ -363,7 +363,7 @@ def read_data(path: str | Path, model: LinearModel) -> tuple[FloatArray, FloatAr
     Raises
     ------
     FileFormatError
-        With a one-line message for any problem with the file.
+        With a one-line message naming the column, row or array at fault.
 
     Examples
     --------

@@ -10,7 +10,7 @@ from ._linalg import FloatArray, SchurForm, right_multiply
 from ._model import LinearModel
 from ._validation import as_time_series
 
-__all__ = ["fixed_gain_innovations", "innovation_chunk", "innovations"]
+__all__ = ["innovation_chunk", "innovations"]
 
 
 def innovations(
@@ -59,19 +59,7 @@ def innovations(
     L = check_filter_gain(model, filter_gain)
     u = as_inputs(model, inputs, z)
     start = as_initial_state(model, x0, z.shape[:-2])
-    return fixed_gain_innovations(model, z, L, u, start)
-
-
-def fixed_gain_innovations(
-    model: LinearModel,
-    z: FloatArray,
-    filter_gain: FloatArray,
-    u: FloatArray,
-    x0: FloatArray,
-    schur: SchurForm | None = None,
-) -> FloatArray:
-    """Unchecked kernel of :func:`innovations` (arguments already validated)."""
-    return innovation_chunk(model, z, filter_gain, u, x0, schur)[0]
+    return innovation_chunk(model, z, L, u, start)[0]
 
 
 def innovation_chunk(

@@ -11,13 +11,13 @@ from .. import _autocovariance as autocovariance_module
 from .._autocovariance import lagged_products, streamed_autocovariance
 from .._files import read_data, read_model
 from .._identifiability import rank_test
-from .._innovations import fixed_gain_innovations
+from .._innovations import innovation_chunk
 from .._linalg import SchurForm, project_psd, psd_factor, symmetric_basis
 
 __all__ = [
     "SchurForm",
     "autocovariance_module",
-    "fixed_gain_innovations",
+    "innovation_chunk",
     "lagged_products",
     "project_psd",
     "psd_factor",
