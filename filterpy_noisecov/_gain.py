@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike
 from ._linalg import FloatArray, project_psd, spectral_radius
 from ._model import LinearModel
 from ._validation import as_covariance
-from .exceptions import ModelError, NoiseCovError
+from .exceptions import CovarianceError, ModelError, NoiseCovError
 
 __all__ = [
     "BURN_IN_DECAY",
@@ -298,10 +298,15 @@ def _time_constant(model: LinearModel, gain: SteadyStateGain) -> float:
 def _floored_r(model: LinearModel, Q: FloatArray, R: FloatArray) -> tuple[FloatArray, float]:
     """``R`` with eigenvalues raised to ``R_FLOOR`` times those of the innovation covariance."""
     w, v = np.linalg.eigh(R)
-    top = max(
-        float(w.max(initial=0.0)),
-        float(np.abs(model.H @ model.G @ Q @ model.G.T @ model.H.T).max(initial=0.0)),
-    )
+    with np.errstate(over="ignore", invalid="ignore"):
+        output_q = model.H @ model.G @ Q @ model.G.T @ model.H.T
+    top = max(float(w.max(initial=0.0)), float(np.abs(output_q).max(initial=0.0)))
+    if not np.isfinite(top):
+        raise CovarianceError(
+            f"Q (largest entry {np.abs(Q).max():.3g}) seen through H G overflows float64 "
+            f"(H G Q G^T H^T is beyond {np.finfo(float).max:.3g}); give Q0/R0 in the units of "
+            "the data (or rescale the model)."
+        )
     tiny = max(1e-12 * top, np.finfo(float).tiny)
     try:
         S = _dare_gain(model, Q, (v * np.maximum(w, tiny)) @ v.T).innovation_covariance

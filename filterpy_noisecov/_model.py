@@ -569,6 +569,14 @@ class ResolvedStructure:
         """Total number of free parameters."""
         return self.Q.n_parameters + self.R.n_parameters
 
+    def require_free_parameters(self) -> None:
+        """Refuse a structure that fixes every entry: there is nothing to estimate."""
+        if self.n_parameters == 0:
+            raise ModelError(
+                "the structure has no free parameters: every entry of Q and R is fixed; mark "
+                "the unknown entries NaN (e.g. NoiseStructure(R=[[np.nan]])) or use 'full'."
+            )
+
     def split(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Evaluate ``(Q(theta), R(theta))`` for ``theta`` of shape ``(..., k)``."""
         k_q = self.Q.n_parameters

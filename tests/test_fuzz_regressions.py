@@ -14,9 +14,12 @@ from filterpy.kalman import KalmanFilter
 from scipy.signal import lfilter
 
 from filterpy_noisecov import (
+    CovarianceError,
     CovarianceStructure,
     DivergenceError,
+    DivergenceWarning,
     LinearModel,
+    ModelError,
     NoiseStructure,
     estimate,
     tune,
@@ -130,3 +133,40 @@ def test_a_diverged_threeom_run_raises_no_runtime_warning():
         warnings.simplefilter("error", RuntimeWarning)
         with pytest.raises(DivergenceError):
             tune(kf, zs, method="threeom")
+
+
+def test_guesses_that_overflow_through_the_model_are_a_covariance_error():
+    """Q0 = 1e300 seen through G = 1e8: a clear error, not an overflow warning."""
+    H = [[1.15, 0.86, -0.09, 1.73], [-1.07, -1.87, -3.3, -1.83], [1.06, -0.96, 0.12, 1.01]]
+    model = LinearModel(np.eye(4), H, G=np.array([[1e8], [0.0], [0.0], [0.0]]))
+    z = np.random.default_rng(0).standard_normal((200, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(CovarianceError, match="overflows float64"):
+            estimate(model, z, Q0=np.eye(1) * 1e300, R0=np.eye(3))
+
+
+@pytest.mark.parametrize("method", ["cm", "threeom"])
+def test_a_structure_with_nothing_free_is_refused_by_every_method(method):
+    """Q fixed at zero and R fixed: nothing to estimate (3-OM used to fail in a reshape)."""
+    F = np.array([[0.81, 1.2, -0.77], [1.66, -0.19, 0.38], [0.0, -0.05, -0.5]])
+    model = LinearModel(F, [[0.0, 1.2, -0.77]])
+    z = np.random.default_rng(1913).standard_normal((100, 1))
+    structure = NoiseStructure(Q=np.zeros((3, 3)), R=[[0.79]])
+    with pytest.raises(ModelError, match="no free parameters"):
+        estimate(model, z, method=method, Q0=np.eye(3), R0=np.eye(1), structure=structure)
+
+
+def test_diverged_runs_of_a_batch_overflow_silently_into_nan():
+    """A batch of random-walk logs the 3-OM diverges on: NaN results and a DivergenceWarning,
+    no overflow RuntimeWarning from evaluating the runaway parameters."""
+    F = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]])
+    H = np.array([[0.89, -0.69, -0.2], [-0.55, 1.14, 1.1], [0.68, 0.69, -1.63]])
+    rng = np.random.default_rng(15656)
+    z = lfilter([1.0], [1.0, -1.0], rng.standard_normal((5, 31, 3)), axis=1)
+    z = z + rng.standard_normal((5, 31, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.warns(DivergenceWarning, match="diverged"):
+            result = estimate(LinearModel(F, H), z, method="threeom", Q0=np.eye(3), R0=np.eye(3))
+    assert np.all(np.isnan(result.Q[result.diverged]))

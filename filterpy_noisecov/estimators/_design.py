@@ -230,8 +230,7 @@ def identifiable_design(
     rank_rtol: float,
 ) -> CMDesign:
     resolved = resolve_noise_structure(structure, model.n_noise, model.n_outputs)
-    if resolved.n_parameters == 0:
-        raise ModelError("the structure has no free parameters: every entry of Q and R is fixed.")
+    resolved.require_free_parameters()
     rtol = check_rank_rtol(rank_rtol)
     bound = counting_bound(model.n_states, model.n_outputs)
     if resolved.n_parameters > bound:

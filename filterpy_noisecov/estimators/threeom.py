@@ -80,6 +80,7 @@ from ..exceptions import (
     NoiseCovError,
     ShortLogWarning,
 )
+from ._design import DEFAULT_RANK_RTOL, cm_design, default_n_lags, unidentifiable_error
 from ._registry import Data, Estimator, Options, documented, make_options, register
 from ._threeom_kernels import (
     PLAUSIBILITY_BAND,
@@ -301,11 +302,10 @@ def _set_up(
     param_Q, param_R = _parametrisations(model, o.structure, o.parametrisation)
     Q0 = as_covariance(cast(ArrayLike, o.Q0), "Q0", model.n_noise)  # checked not None
     R0 = as_covariance(cast(ArrayLike, o.R0), "R0", model.n_outputs, positive_definite=True)
+    ResolvedStructure(param_Q.structure, param_R.structure).require_free_parameters()
     _require_identifiable(model, param_Q, param_R, Q0, R0)
     theta0 = np.concatenate([param_Q.initial(Q0), param_R.initial(R0)])
     k = theta0.size
-    if k == 0:
-        raise ModelError("the structure has no free parameters: every entry of Q and R is fixed.")
     if zb.shape[1] * model.n_outputs < k:
         raise DataError(
             f"3-OM needs at least as many scalar measurements as parameters: {zb.shape[1]} "
@@ -413,8 +413,6 @@ def _require_identifiable(
     model, not of the estimator: 3-OM on an unidentifiable structure would
     return its prior in the invisible directions (or diverge) instead of saying so.
     """
-    from ._design import DEFAULT_RANK_RTOL, cm_design, default_n_lags, unidentifiable_error
-
     if model.is_time_varying:
         return
     structure = ResolvedStructure(param_Q.structure, param_R.structure)
@@ -467,19 +465,19 @@ def _result(
     """Assemble the estimate: Q, R, entries with their covariance, warnings."""
     param_Q, param_R = problem.param_Q, problem.param_R
     kq = param_Q.n_parameters
-    Q = param_Q.evaluate(out.theta[:, :kq])[0]
-    R = param_R.evaluate(out.theta[:, kq:])[0]
+    with np.errstate(all="ignore"):  # a diverged run's theta may overflow; it becomes NaN
+        Q = param_Q.evaluate(out.theta[:, :kq])[0]
+        R = param_R.evaluate(out.theta[:, kq:])[0]
+        jac = _entry_jacobian(param_Q, param_R, out.theta)
+        covariance = jac @ out.P_theta @ np.swapaxes(jac, 1, 2)
+        covariance = 0.5 * (covariance + np.swapaxes(covariance, 1, 2))
     Q = np.where(diverged[:, None, None], np.nan, Q)
     R = np.where(diverged[:, None, None], np.nan, R)
     structure = ResolvedStructure(param_Q.structure, param_R.structure)
     entries = np.concatenate(
         [param_Q.structure.parameters(Q), param_R.structure.parameters(R)], axis=1
     )
-    jac = _entry_jacobian(param_Q, param_R, out.theta)
-    covariance = jac @ out.P_theta @ np.swapaxes(jac, 1, 2)
-    covariance = np.where(
-        diverged[:, None, None], np.nan, 0.5 * (covariance + np.swapaxes(covariance, 1, 2))
-    )
+    covariance = np.where(diverged[:, None, None], np.nan, covariance)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=1, axis2=2), 0.0))
     on_boundary = _on_boundary(structure, Q, R, se) & ~diverged
     ok = ~diverged
