@@ -34,7 +34,7 @@ import scipy.optimize
 from ._linalg import FloatArray, min_eigenvalues, project_psd
 from ._model import CovarianceStructure, ResolvedStructure
 
-__all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "psd_constrained_lstsq"]
+__all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "onto_cone", "psd_constrained_lstsq"]
 
 
 class ConstrainedSolution(NamedTuple):
@@ -165,14 +165,16 @@ def _interior(
     return None
 
 
-def _into_cone(
+def onto_cone(
     theta: FloatArray, structure: ResolvedStructure, theta_start: FloatArray
-) -> FloatArray:
-    """Pull ADMM's answer (feasible to its tolerance only) onto the PSD cone.
+) -> tuple[FloatArray, np.ndarray[Any, np.dtype[np.bool_]]]:
+    """Move each run's ``theta`` onto the PSD cone, staying inside the structure.
 
-    Along the segment to an interior point, to the last point where every
-    eigenvalue is >= 0 (bisection; the step is of the order of ADMM's tolerance).
-    Without an interior point the answer is returned as it is.
+    Along the segment to an interior point (:func:`_interior`; without one, the offset
+    ``theta = 0`` when it is PSD), to the last point where every eigenvalue is >= 0
+    (bisection). For ADMM's answer the step is of the order of its tolerance; for an
+    estimator without a constraint it is the honest PSD answer nearest along that line.
+    Returns the moved ``theta`` and which runs moved; a run with neither anchor stays.
     """
     k_q = structure.Q.n_parameters
     parts = tuple(
@@ -180,23 +182,27 @@ def _into_cone(
         for s, sl in ((structure.Q, slice(0, k_q)), (structure.R, slice(k_q, None)))
         if s.n_parameters
     )
+
+    def psd(candidate: FloatArray) -> bool:
+        return all(float(min_eigenvalues(s.matrix(candidate[sl]))) >= 0 for s, sl in parts)
+
     out = theta.copy()
+    moved = np.zeros(theta.shape[0], dtype=bool)
     for run in range(theta.shape[0]):
-
-        def psd(candidate: FloatArray) -> bool:
-            return all(float(min_eigenvalues(s.matrix(candidate[sl]))) >= 0 for s, sl in parts)
-
         if psd(theta[run]):
             continue
-        inside = _interior(parts, theta_start[run])
-        if inside is None:
+        anchor = _interior(parts, theta_start[run])
+        if anchor is None and psd(np.zeros_like(theta[run])):
+            anchor = np.zeros_like(theta[run])
+        if anchor is None:
             continue
         low, high = 0.0, 1.0  # psd at low, not at high
         for _ in range(60):
             mid = 0.5 * (low + high)
-            low, high = (mid, high) if psd(inside + mid * (theta[run] - inside)) else (low, mid)
-        out[run] = inside + low * (theta[run] - inside)
-    return np.asarray(out)
+            low, high = (mid, high) if psd(anchor + mid * (theta[run] - anchor)) else (low, mid)
+        out[run] = anchor + low * (theta[run] - anchor)
+        moved[run] = True
+    return np.asarray(out), moved
 
 
 def _barrier_solve(
@@ -266,7 +272,7 @@ def psd_constrained_lstsq(
         if all(b is not None for b in barrier):
             return ConstrainedSolution(np.array(barrier), np.ones(n_runs, dtype=bool), 0)
     solution = _admm(design, rhs, structure, theta_start, rtol, max_iter)
-    solution = solution._replace(theta=_into_cone(solution.theta, structure, theta_start))
+    solution = solution._replace(theta=onto_cone(solution.theta, structure, theta_start)[0])
     if k > BARRIER_MAX_PARAMETERS and not np.all(solution.converged):
         theta, converged = solution.theta.copy(), solution.converged.copy()
         for run in np.nonzero(~converged)[0]:  # slow but sure for the runs ADMM left behind

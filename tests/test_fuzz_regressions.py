@@ -18,9 +18,11 @@ from filterpy_noisecov import (
     CovarianceStructure,
     DivergenceError,
     DivergenceWarning,
+    IndefiniteEstimateWarning,
     LinearModel,
     ModelError,
     NoiseStructure,
+    ShortLogWarning,
     estimate,
     tune,
 )
@@ -170,3 +172,51 @@ def test_diverged_runs_of_a_batch_overflow_silently_into_nan():
         with pytest.warns(DivergenceWarning, match="diverged"):
             result = estimate(LinearModel(F, H), z, method="threeom", Q0=np.eye(3), R0=np.eye(3))
     assert np.all(np.isnan(result.Q[result.diverged]))
+
+
+def test_rank_rtol_of_the_wrong_type_is_named():
+    model = LinearModel([[0.5]], [[1.0]])
+    z = np.random.default_rng(0).standard_normal((3, 200, 1))
+    with pytest.raises(ModelError, match="rank_rtol must be a number"):
+        estimate(model, z, Q0=[[1.0]], R0=[[1.0]], rank_rtol="x")
+
+
+def test_an_indefinite_single_basis_matrix_gives_exactly_zero():
+    """Q = c B with B indefinite: c = 0 is the only PSD point (there is no interior), and the
+    answer is exactly that, not ADMM's -1e-9."""
+    F = np.array([[1.0, 0.57, 0.31], [-0.11, 0.38, -1.01], [0.54, -0.91, -0.19]])
+    H = F[:2].copy()
+    rng = np.random.default_rng(275)
+    z = lfilter([1.0], [1.0, -0.99], rng.standard_normal((30, 2)), axis=0)
+    z = z + rng.standard_normal((1, 2))
+    B = np.array([[0.2, -1.45, -0.35], [-1.45, 1.8, 0.95], [-0.35, 0.95, 0.3]])
+    assert np.linalg.eigvalsh(B)[0] < 0
+    Q0 = np.array([[0.07, 0.11, -0.074], [0.11, 0.701, -0.427], [-0.074, -0.427, 0.329]])
+    R0 = np.array([[0.886, 0.308], [0.308, 0.166]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = estimate(LinearModel(F, H), z, Q0=Q0, R0=R0, structure=NoiseStructure(Q=B[None]))
+    assert np.all(result.Q == 0.0) and result.on_boundary
+    _assert_psd(result.R, "R")
+
+
+def test_an_indefinite_recursive_estimate_is_moved_onto_the_cone_and_said_so():
+    """3-OM with fixed diagonal entries: the recursion can end indefinite; the result is
+    PSD, flagged on the boundary, with an IndefiniteEstimateWarning and a note."""
+    F = np.array([[0.495, 0.553], [-0.226, -0.235]])
+    H = np.array([[0.51, 1.1], [1.23, -0.49]])
+    z = np.random.default_rng(65535).standard_normal((4, 85, 2))
+    known = np.array([[2.0, np.nan], [np.nan, np.nan]])
+    structure = NoiseStructure(Q=known, R=known)
+    Q0 = np.array([[0.993, 0.019], [0.019, 0.946]])
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=ShortLogWarning)
+        with pytest.warns(IndefiniteEstimateWarning, match="moved onto the PSD cone"):
+            result = estimate(
+                LinearModel(F, H), z, method="threeom", Q0=Q0, R0=np.eye(2), structure=structure
+            )
+    for run in range(4):
+        _assert_psd(result.Q[run], f"Q[{run}]")
+        _assert_psd(result.R[run], f"R[{run}]")
+        assert result.Q[run, 0, 0] == 2.0 and result.R[run, 0, 0] == 2.0
+    assert np.any(result.on_boundary) and "moved onto the PSD cone" in result.notes[0]

@@ -44,6 +44,7 @@ from .._warnings import warn
 from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
 from ._design import (
     DEFAULT_RANK_RTOL,
+    check_rank_rtol,
     cm_design,
     default_burn_in,
     default_n_lags,
@@ -290,7 +291,7 @@ class _Pass:
         recorded = {
             "n_lags": lags,
             "constraint": o.constraint,
-            "rank_rtol": float(o.rank_rtol),
+            "rank_rtol": check_rank_rtol(o.rank_rtol),
             "x0_given": data.x0 is not None,
             "inputs_given": data.inputs is not None,
             "refine": refining,

@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike
 from .._arguments import as_initial_state, as_inputs
 from .._batching import Batch
 from .._gain import usable_filter
-from .._linalg import FloatArray, boundary_mask
+from .._linalg import FloatArray, boundary_mask, min_eigenvalues
 from .._model import (
     LinearModel,
     NoiseStructure,
@@ -61,6 +61,7 @@ from .._model import (
     resolve_noise_structure,
 )
 from .._parametrisation import MatrixParametrisation, Parametrisation
+from .._psd_lstsq import onto_cone
 from .._result import BoolArray, ThreeOMEstimate, Trajectory
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import (
@@ -76,6 +77,7 @@ from ..exceptions import (
     DataError,
     DivergenceError,
     DivergenceWarning,
+    IndefiniteEstimateWarning,
     ModelError,
     NoiseCovError,
     ShortLogWarning,
@@ -477,9 +479,10 @@ def _result(
     entries = np.concatenate(
         [param_Q.structure.parameters(Q), param_R.structure.parameters(R)], axis=1
     )
+    Q, R, entries, notes = _onto_cone(structure, Q, R, entries, diverged)
     covariance = np.where(diverged[:, None, None], np.nan, covariance)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=1, axis2=2), 0.0))
-    on_boundary = _on_boundary(structure, Q, R, se) & ~diverged
+    on_boundary = (_on_boundary(structure, Q, R, se) | bool(notes)) & ~diverged
     ok = ~diverged
     if np.any(ok):
         stuck = _warn_nothing_learnt(
@@ -507,7 +510,7 @@ def _result(
         entries=pick(entries),
         parameter_covariance=pick(covariance),
         on_boundary=pick(on_boundary),
-        notes=(),
+        notes=notes,
         theta_covariance=pick(out.P_theta),
         diverged=pick(diverged),
         diverged_at=pick(out.diverged_at),
@@ -516,6 +519,44 @@ def _result(
         innovation_covariance=pick(out.innovation_covariance),
         structure=structure,
     )
+
+
+def _onto_cone(
+    structure: ResolvedStructure,
+    Q: FloatArray,
+    R: FloatArray,
+    entries: FloatArray,
+    diverged: BoolArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, tuple[str, ...]]:
+    """An indefinite estimate (possible when fixed entries or linear coordinates do not keep
+    Q, R PSD) moved onto the PSD cone within the structure, with a warning and a note."""
+    alive = ~diverged[:, None, None]  # a diverged run's NaN would stop LAPACK
+    smallest = np.stack(
+        [min_eigenvalues(np.where(alive, Q, 0.0)), min_eigenvalues(np.where(alive, R, 0.0))],
+        axis=-1,
+    )
+    scale = np.stack([np.abs(Q).max(axis=(1, 2)), np.abs(R).max(axis=(1, 2))], axis=-1)
+    indefinite = np.any(smallest < -1e-12 * scale, axis=-1) & ~diverged
+    if not np.any(indefinite):
+        return Q, R, entries, ()
+    moved, pulled = onto_cone(entries[indefinite], structure, entries[indefinite])
+    entries = entries.copy()
+    entries[indefinite] = moved
+    Q_new, R_new = structure.split(entries)
+    runs = np.nonzero(indefinite)[0][pulled]
+    Q, R = Q.copy(), R.copy()
+    Q[runs], R[runs] = Q_new[runs], R_new[runs]
+    message = (
+        f"the recursive estimate is indefinite in {int(indefinite.sum())} of {len(Q)} run(s) "
+        f"(smallest eigenvalues Q {np.nanmin(smallest[indefinite, 0]):.3g}, R "
+        f"{np.nanmin(smallest[indefinite, 1]):.3g}): the structure's fixed entries (or linear "
+        "coordinates) do not keep it PSD, so it was moved onto the PSD cone along the line to "
+        "a positive definite point of the structure (result.on_boundary); the standard errors "
+        "are the recursion's. parametrisation='log' with a full or diagonal structure keeps "
+        "the estimate PSD by construction."
+    )
+    warn(message, IndefiniteEstimateWarning)
+    return Q, R, entries, (message,)
 
 
 def _on_boundary(
