@@ -4,17 +4,20 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from ._model import LinearModel
 from ._result import NoiseCovEstimate
+from ._validation import as_time_series
 from .estimators import cm as _cm  # noqa: F401 - registers "cm"
 from .estimators import threeom as _threeom  # noqa: F401 - registers "threeom" and "ekf"
 from .estimators._registry import Data, get, make_options, methods
+from .exceptions import ModelError
 
 __all__ = ["METHODS", "estimate"]
 
-#: Methods accepted by :func:`estimate` (the registry, see ``estimators._registry``).
+#: The built-in methods; ``estimators._registry.methods()`` also lists those registered later.
 METHODS = methods()
 
 
@@ -82,4 +85,22 @@ def estimate(
     ('threeom', (200, 1, 1))
     """
     estimator = get(method)
-    return estimator.run(model, Data(measurements, inputs, x0), make_options(method, options))
+    result = estimator.run(model, Data(measurements, inputs, x0), make_options(method, options))
+    z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
+    _check_shapes(estimator.name, result, model, z.shape[0] if z.ndim == 3 else None)
+    return result
+
+
+def _check_shapes(
+    name: str, result: NoiseCovEstimate, model: LinearModel, runs: int | None
+) -> None:
+    """A registered estimator's Q and R have the shapes its data ask for (one per run)."""
+    batch = () if runs is None else (runs,)
+    for label, matrix, size in (("Q", result.Q, model.n_noise), ("R", result.R, model.n_outputs)):
+        expected = (*batch, size, size)
+        if np.shape(matrix) != expected:
+            raise ModelError(
+                f"method {name!r} returned {label} of shape {np.shape(matrix)}, expected "
+                f"{expected}: the estimator breaks the registry's contract (one (m, m) matrix "
+                "per run; see docs/architecture.md)."
+            )

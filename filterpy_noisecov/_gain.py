@@ -11,9 +11,9 @@ filter stop correcting it, so its error dynamics become marginally stable).
 :func:`usable_filter` applies two documented rules before anything is written
 back to a filter:
 
-* **R floor**: eigenvalues of ``R`` are raised to at least
-  :data:`R_FLOOR` times the largest eigenvalue of the innovation covariance
-  ``S = H P H^T + R``;
+* **R floor**: ``R`` is raised where needed so that ``S^-1/2 R S^-1/2 >=``
+  :data:`R_FLOOR` ``I``, with ``S = H P H^T + R`` the innovation covariance
+  (the same rule in any units of each output channel);
 * **stability margin**: the closed loop ``F - K_p H`` must forget its start
   within a tenth of the log: its time constant ``-1 / log(rho)`` may be at most
   ``n_samples /`` :data:`MIN_TIME_CONSTANTS` samples (a filter with a longer
@@ -237,7 +237,8 @@ class UsableFilter(NamedTuple):
     gain : SteadyStateGain
         Their steady-state filter.
     r_floor : float
-        The floor applied to the eigenvalues of ``R`` (raised where smaller).
+        The smallest eigenvalue of the written-back ``R`` (raised, where it was below
+        ``R_FLOOR`` relative to the innovation covariance).
     r_raised : bool
         True when the floor changed ``R``.
     q_lift : float
@@ -270,8 +271,9 @@ class UsableFilter(NamedTuple):
         lines = []
         if self.r_raised:
             lines.append(
-                f"R's eigenvalues were raised to at least {self.r_floor:.3g} (R_FLOOR = "
-                f"{R_FLOOR:g} of the innovation covariance) so that R is positive definite"
+                f"R was raised to R_FLOOR = {R_FLOOR:g} of the innovation covariance where it "
+                f"was smaller (S^-1/2 R S^-1/2 >= {R_FLOOR:g} I; smallest eigenvalue now "
+                f"{self.r_floor:.3g}) so that R is positive definite"
             )
         if self.q_lift > 0:
             dirs = "; ".join(np.array2string(v, precision=3) for v in self.q_lift_directions.T)
@@ -296,7 +298,13 @@ def _time_constant(model: LinearModel, gain: SteadyStateGain) -> float:
 
 
 def _floored_r(model: LinearModel, Q: FloatArray, R: FloatArray) -> tuple[FloatArray, float]:
-    """``R`` with eigenvalues raised to ``R_FLOOR`` times those of the innovation covariance."""
+    """``R`` raised, where needed, so that ``S^-1/2 R S^-1/2 >= R_FLOOR I``.
+
+    ``S`` is the innovation covariance of the filter. Measured against ``S`` (not against
+    its largest eigenvalue) the floor is the same in any units of each output channel, so
+    a quiet sensor next to a loud one keeps its own small R. Returns the covariance and its
+    smallest eigenvalue.
+    """
     w, v = np.linalg.eigh(R)
     with np.errstate(over="ignore", invalid="ignore"):
         output_q = model.H @ model.G @ Q @ model.G.T @ model.H.T
@@ -310,11 +318,17 @@ def _floored_r(model: LinearModel, Q: FloatArray, R: FloatArray) -> tuple[FloatA
     tiny = max(1e-12 * top, np.finfo(float).tiny)
     try:
         S = _dare_gain(model, Q, (v * np.maximum(w, tiny)) @ v.T).innovation_covariance
-        scale = float(np.linalg.eigvalsh(S)[-1])
     except NoiseCovError:
-        scale = top
-    floor = R_FLOOR * scale if scale > 0 else tiny
-    return np.asarray((v * np.maximum(w, floor)) @ v.T), floor
+        S = output_q + R  # no steady-state filter yet: the one-step covariance
+    ws, vs = np.linalg.eigh(0.5 * (S + S.T))
+    ws = np.maximum(ws, tiny)
+    root, inv_root = (vs * np.sqrt(ws)) @ vs.T, (vs / np.sqrt(ws)) @ vs.T
+    ww, vw = np.linalg.eigh(inv_root @ R @ inv_root)
+    if ww.size == 0 or ww[0] >= R_FLOOR:
+        return R, float(w.min(initial=0.0))
+    raised = root @ ((vw * np.maximum(ww, R_FLOOR)) @ vw.T) @ root
+    raised = 0.5 * (raised + raised.T)
+    return np.asarray(raised), float(np.linalg.eigvalsh(raised)[0])
 
 
 def usable_filter(

@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from ._linalg import FloatArray
 from ._model import CovarianceStructure, LinearModel, ResolvedStructure
@@ -160,6 +161,8 @@ class Vocabulary:
     )
     known: str = "{symbol} known (NoiseStructure({symbol}=<the known matrix>))"
     drop_item: str = "without column {i}"
+    #: Where an interface takes what it hands the estimator itself (option -> its spelling).
+    sources: tuple[tuple[str, str], ...] = ()
 
     def render(self, hint: Hint) -> str:
         """The text of one hint."""
@@ -276,8 +279,6 @@ def _fix_candidates(
     model: LinearModel, structure: ResolvedStructure, null: FloatArray, n_lags: int
 ) -> list[Candidate]:
     """Fix as many parameters as there are invisible directions, chosen so that none is left."""
-    import scipy.linalg
-
     d = null.shape[1]
     k_q = structure.Q.n_parameters
     choices = []

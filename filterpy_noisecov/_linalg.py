@@ -108,28 +108,35 @@ def min_eigenvalues(matrices: FloatArray) -> FloatArray:
 def inverse_and_logdet(matrices: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Inverse, log-determinant and determinant sign of each matrix in a stack.
 
-    Closed forms for 1 x 1 and 2 x 2 matrices; LAPACK otherwise. Meant for
-    small, well-conditioned SPD matrices such as innovation covariances.
+    Closed forms for 1 x 1 and 2 x 2 matrices (scaled by the largest entry, so the
+    determinant cannot overflow); LAPACK otherwise. A singular or non-finite matrix
+    gets a NaN inverse and sign 0, never an exception or a warning. Meant for small
+    SPD matrices such as innovation covariances.
     """
     size = matrices.shape[-1]
-    if size == 1:
-        det = matrices[..., 0, 0]
-        inv = 1.0 / matrices
-    elif size == 2:
-        a, b = matrices[..., 0, 0], matrices[..., 0, 1]
-        c, d = matrices[..., 1, 0], matrices[..., 1, 1]
-        det = a * d - b * c
-        inv = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
-    else:  # a singular (or non-finite) matrix gets a NaN inverse and sign 0, not an exception
+    if size > 2:
         sign, logdet = np.linalg.slogdet(matrices)
         regular = (sign != 0) & np.isfinite(logdet)
         eye = np.broadcast_to(np.eye(size), matrices.shape)
         inv = np.linalg.inv(np.where(regular[..., None, None], matrices, eye))
-        inv = np.where(regular[..., None, None], inv, np.nan)
-        return np.asarray(inv), np.asarray(logdet), np.asarray(np.where(regular, sign, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        logdet = np.log(np.abs(det))
-    return np.asarray(inv), np.asarray(logdet), np.asarray(np.sign(det))
+    else:
+        with np.errstate(all="ignore"):
+            unit = np.abs(matrices).max(axis=(-1, -2))
+            unit = np.where((unit > 0) & np.isfinite(unit), unit, 1.0)
+            m = matrices / unit[..., None, None]
+            if size == 1:
+                det_u = m[..., 0, 0]
+                adjugate = np.ones_like(m)
+            else:
+                a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+                det_u = a * d - b * c
+                adjugate = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2)
+            inv = adjugate / (det_u * unit)[..., None, None]
+            logdet = np.log(np.abs(det_u)) + size * np.log(unit)
+        sign = np.sign(det_u)
+        regular = (det_u != 0) & np.isfinite(det_u) & np.all(np.isfinite(inv), axis=(-1, -2))
+    inv = np.where(regular[..., None, None], inv, np.nan)
+    return np.asarray(inv), np.asarray(logdet), np.asarray(np.where(regular, sign, 0.0))
 
 
 class SchurForm:

@@ -402,6 +402,7 @@ class CovarianceStructure:
         basis = basis_all[keep]
         names = tuple(f"{symbol}[{pairs[k][0]},{pairs[k][1]}]" for k in keep)
         offset = np.where(free, 0.0, arr)
+        offset = 0.5 * (offset + offset.T)  # mirrored entries equal to allclose: make them exact
         # Nothing fixed, or only zero off-diagonals: the full or diagonal structure under
         # another name (its PSD projection stays inside, so the estimate is snapped exactly).
         kind = "known entries"

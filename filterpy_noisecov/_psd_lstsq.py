@@ -148,20 +148,27 @@ def _interior(
 
     First the PSD projection of the start lifted by a small multiple of I (close to the
     optimum when every entry is free); with fixed entries that may leave the cone, so
-    then points on the way to a "centre" whose free diagonal entries dominate the fixed
-    entries and whose free off-diagonals are zero. No interior at all (fixed entries
-    that make ``M`` singular) gives ``None``.
+    then points on the way to a "centre" with zero free off-diagonals and free diagonal
+    entries doubled until they dominate the fixed entries. No interior at all (fixed
+    entries that make ``M`` singular) gives ``None``.
     """
-    near, centre = theta_start.copy(), theta_start.copy()
+    near = theta_start.copy()
+    levels = []
     for s, sl in parts:
         M = project_psd(s.matrix(theta_start[sl]))
         level = max(float(np.trace(M)) / s.size, s.size * float(np.abs(s.offset).max()), 1e-12)
         near[sl] = s.parameters(M + 1e-3 * level * np.eye(s.size))
-        centre[sl] = s.parameters(s.offset + level * np.eye(s.size))
-    for weight in (1.0, 0.5, 0.1, 0.0):
-        theta = weight * near + (1.0 - weight) * centre
-        if _positive_definite([s.matrix(theta[sl]) for s, sl in parts]):
-            return np.asarray(theta)
+        levels.append(level)
+    if _positive_definite([s.matrix(near[sl]) for s, sl in parts]):
+        return np.asarray(near)
+    for doubling in range(64):  # free diagonals grow until they dominate the fixed entries
+        centre = theta_start.copy()
+        for (s, sl), level in zip(parts, levels, strict=True):
+            centre[sl] = s.parameters(s.offset + level * 2.0**doubling * np.eye(s.size))
+        for weight in (0.5, 0.1, 0.0):
+            theta = weight * near + (1.0 - weight) * centre
+            if _positive_definite([s.matrix(theta[sl]) for s, sl in parts]):
+                return np.asarray(theta)
     return None
 
 
@@ -268,12 +275,10 @@ def psd_constrained_lstsq(
             ).x
         return ConstrainedSolution(theta, np.ones(n_runs, dtype=bool), 0)
     if k <= BARRIER_MAX_PARAMETERS:
-        barrier = [_barrier_solve(design, rhs[r], structure, theta_start[r]) for r in range(n_runs)]
-        if all(b is not None for b in barrier):
-            return ConstrainedSolution(np.array(barrier), np.ones(n_runs, dtype=bool), 0)
+        return _barrier_runs(design, rhs, structure, theta_start, rtol, max_iter)
     solution = _admm(design, rhs, structure, theta_start, rtol, max_iter)
     solution = solution._replace(theta=onto_cone(solution.theta, structure, theta_start)[0])
-    if k > BARRIER_MAX_PARAMETERS and not np.all(solution.converged):
+    if not np.all(solution.converged):
         theta, converged = solution.theta.copy(), solution.converged.copy()
         for run in np.nonzero(~converged)[0]:  # slow but sure for the runs ADMM left behind
             retry = _barrier_solve(design, rhs[run], structure, theta_start[run])
@@ -281,6 +286,33 @@ def psd_constrained_lstsq(
                 theta[run], converged[run] = retry, True
         return ConstrainedSolution(theta, converged, solution.iterations)
     return solution
+
+
+def _barrier_runs(
+    design: FloatArray,
+    rhs: FloatArray,
+    structure: ResolvedStructure,
+    theta_start: FloatArray,
+    rtol: float,
+    max_iter: int,
+) -> ConstrainedSolution:
+    """Every run by the barrier method; ADMM (pulled onto the cone) for the runs without a
+    strictly feasible start."""
+    n_runs = theta_start.shape[0]
+    theta, converged = theta_start.copy(), np.ones(n_runs, dtype=bool)
+    missing = []
+    for run in range(n_runs):
+        answer = _barrier_solve(design, rhs[run], structure, theta_start[run])
+        if answer is None:
+            missing.append(run)
+        else:
+            theta[run] = answer
+    if not missing:
+        return ConstrainedSolution(theta, converged, 0)
+    sub = _admm(design, rhs[missing], structure, theta_start[missing], rtol, max_iter)
+    theta[missing] = onto_cone(sub.theta, structure, theta_start[missing])[0]
+    converged[missing] = sub.converged
+    return ConstrainedSolution(theta, converged, sub.iterations)
 
 
 def _admm(

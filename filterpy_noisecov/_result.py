@@ -18,24 +18,26 @@ __all__ = [
     "NoiseCovEstimate",
     "ThreeOMEstimate",
     "Trajectory",
+    "freeze_arrays",
+    "jsonable",
 ]
 
 BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """Convert numpy values (recursively) into plain JSON-compatible Python values."""
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (np.floating, float)):
         number = float(value)
         return number if np.isfinite(number) else None
     if isinstance(value, (np.integer, np.bool_)):
         return value.item()
     if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     return value
 
 
@@ -101,7 +103,7 @@ class IdentifiabilityReport:
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dictionary."""
         return dict(
-            _jsonable(
+            jsonable(
                 {
                     "identifiable": self.identifiable,
                     "rank": self.rank,
@@ -117,7 +119,8 @@ class IdentifiabilityReport:
         )
 
 
-def _freeze(array: Any) -> Any:
+def freeze_arrays(array: Any) -> Any:
+    """A read-only copy of an array (None stays None): result records never share memory."""
     if array is None:
         return None
     out = np.array(array, copy=True)
@@ -199,7 +202,7 @@ class NoiseCovEstimate:
         object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
         for cls in type(self).__mro__:
             for name in vars(cls).get("_array_fields", ()):
-                object.__setattr__(self, name, _freeze(getattr(self, name)))
+                object.__setattr__(self, name, freeze_arrays(getattr(self, name)))
 
     @property
     def batched(self) -> bool:
@@ -302,7 +305,7 @@ class NoiseCovEstimate:
             value = getattr(self, f.name)
             data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
         data["standard_errors"] = self.standard_errors
-        return dict(_jsonable(data))
+        return dict(jsonable(data))
 
 
 @dataclass(frozen=True, eq=False)
@@ -412,12 +415,12 @@ class Trajectory:
     P_theta: FloatArray
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "theta", _freeze(self.theta))
-        object.__setattr__(self, "P_theta", _freeze(self.P_theta))
+        object.__setattr__(self, "theta", freeze_arrays(self.theta))
+        object.__setattr__(self, "P_theta", freeze_arrays(self.P_theta))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dictionary."""
-        return dict(_jsonable({"theta": self.theta, "P_theta": self.P_theta}))
+        return dict(jsonable({"theta": self.theta, "P_theta": self.P_theta}))
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,14 +18,15 @@ import numpy as np
 import scipy.stats
 
 from ._arguments import closed_loop_matrix
+from ._autocovariance import AutocovarianceMap
 from ._gain import SteadyStateGain, UsableFilter, burn_in_for, usable_filter
 from ._innovations import innovation_chunk
 from ._linalg import FloatArray
 from ._model import LinearModel
-from ._result import NoiseCovEstimate, _freeze, _jsonable
+from ._result import NoiseCovEstimate, freeze_arrays, jsonable
 from ._uncertainty import WEAK_K_SIGMA, weak_directions
 from ._warnings import warn
-from .diagnostics import WhitenessReport, whiteness
+from .diagnostics import WhitenessReport, plot_autocorrelation, whiteness
 from .exceptions import NoiseCovError, TuningWarning
 
 __all__ = ["TEST_LEVEL", "TuningReport", "tuning_report"]
@@ -98,8 +99,8 @@ class TuningReport:
 
     def __post_init__(self) -> None:
         for name in ("Q", "R", "filter_gain", "predictor_gain", "prior_covariance", "model_Q"):
-            object.__setattr__(self, name, _freeze(getattr(self, name)))
-        object.__setattr__(self, "standard_errors", _freeze(self.standard_errors))
+            object.__setattr__(self, name, freeze_arrays(getattr(self, name)))
+        object.__setattr__(self, "standard_errors", freeze_arrays(self.standard_errors))
 
     def summary(self) -> str:
         """Readable report: estimate, passes, standard errors, before/after diagnostics."""
@@ -138,12 +139,10 @@ class TuningReport:
         for f in fields(self):
             value = getattr(self, f.name)
             data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
-        return dict(_jsonable(data))
+        return dict(jsonable(data))
 
     def plot_autocorrelation(self, path: str | None = None) -> Any:
         """Figure of the innovation autocorrelation before and after tuning."""
-        from .diagnostics import plot_autocorrelation
-
         reports = {k: v for k, v in (("before", self.before), ("after", self.after)) if v}
         return plot_autocorrelation(reports, path)
 
@@ -215,8 +214,6 @@ def expected_tests(
     ... a mean and a spread from the same linear map. Without a usable covariance
     (NaN) the plain white-noise values are returned.
     """
-    from ._autocovariance import AutocovarianceMap
-
     p = model.n_outputs
     S_inv = np.linalg.inv(gain.innovation_covariance)
     dof = p * p * n_lags

@@ -147,7 +147,7 @@ def _flag_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
 
 
 #: How the fixes of an unidentifiable structure are spelled for the command line.
-CLI_VOCABULARY_TEXT = {
+CLI_VOCABULARY_TEXT: dict[str, Any] = {
     "more_lags": "more lags (--n-lags {n_lags})",
     "diagonal": "a diagonal {symbol} (--{lower}-structure diagonal)",
     "diagonal_both": "diagonal Q and R (--q-structure diagonal --r-structure diagonal)",
@@ -181,6 +181,14 @@ def _estimate_command(args: argparse.Namespace) -> int:
                 raise ModelError(
                     f"{args.model} gives a filter_gain, which only the correlation method uses; "
                     f"--method {args.method} starts from Q0 and R0: replace filter_gain by them."
+                )
+            steering = sorted({"max_iterations", "tolerance"} & set(options))
+            if steering:
+                flags_text = " and ".join("--" + name.replace("_", "-") for name in steering)
+                raise ModelError(
+                    f"{flags_text} steer(s) the refinement, which a filter_gain in {args.model} "
+                    "turns off (one pass with that gain); remove them, or replace filter_gain "
+                    "by Q0 and R0 in the model file."
                 )
             given = options | {"filter_gain": extras["filter_gain"], "structure": structure}
             est = get("cm").run(model, Data(z, u), make_options("cm", given))

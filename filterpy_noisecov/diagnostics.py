@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike
 
 from ._autocovariance import lagged_products
 from ._linalg import FloatArray
-from ._result import _jsonable
+from ._result import jsonable
 from ._validation import as_covariance, as_float_array, check_count, data_scale
 from .exceptions import DataError, DimensionError
 
@@ -91,7 +91,7 @@ class WhitenessReport:
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dictionary."""
         return dict(
-            _jsonable(
+            jsonable(
                 {
                     "n_samples": self.n_samples,
                     "band": self.band,

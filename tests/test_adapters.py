@@ -240,7 +240,7 @@ def test_apply_tuning_in_place(two_state_logs):
         (
             lambda kf: setattr(kf, "Q", 0.1),
             DimensionError,
-            "kf.Q has 0 dimension.*filterpy adds a scalar Q",
+            r"kf.Q has shape \(\).*filterpy adds a scalar Q",
         ),
         (
             lambda kf: setattr(kf, "R", np.eye(3)),
@@ -265,7 +265,7 @@ def test_measurement_errors(two_state_logs):
     F, H, Q, R, z = two_state_logs
     kf = make_filter(F, H, Q, R)
     with pytest.raises(
-        DimensionError, match=r"zs has shape \(1000, 3\) but should be \(n_samples, 2\)"
+        DimensionError, match=r"zs has shape \(1000, 3\) but should be one log \(n_samples, 2\)"
     ):
         tune(kf, np.ones((1000, 3)))
     bad = z[:1000].copy()
@@ -369,7 +369,7 @@ def test_time_response_data_is_transposed(plant):
         )
     assert est.Q.shape == (1, 1) and est.R.shape == (2, 2)
     assert est.estimate.on_boundary and np.all(np.linalg.eigvalsh(est.R) > 0)  # floored
-    assert any("R's eigenvalues were raised" in line for line in est.report.adjustments)
+    assert any("R was raised to R_FLOOR" in line for line in est.report.adjustments)
 
 
 def test_continuous_system_needs_dt_and_uses_van_loan():

@@ -282,3 +282,50 @@ def test_no_upstream_module_imports_a_downstream_one():
                 if _layer(target) > here:
                     problems.append(f"{'.'.join(relative.parts)} imports {target}")
     assert not problems, problems
+
+
+#: Modules that may import lazily inside a function: the command line keeps its start-up
+#: fast, and python-control (a second to import) is loaded only when a system is used.
+LAZY_IMPORTERS = {"cli", "adapters.control", "testing.strategies"}
+#: The only modules that may import filterpy or python-control.
+THIRD_PARTY_MODELS = {"adapters.filterpy", "adapters.control", "testing.strategies"}
+
+
+def test_no_function_level_import_dodges_a_cycle():
+    problems = []
+    for path, tree in _modules():
+        name = ".".join(path.relative_to(PACKAGE).with_suffix("").parts)
+        if name in LAZY_IMPORTERS:
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for inner in ast.walk(node):
+                    if isinstance(inner, (ast.Import, ast.ImportFrom)):
+                        module = getattr(inner, "module", None) or inner.names[0].name
+                        if module.split(".")[0] not in ("matplotlib", "threadpoolctl"):
+                            problems.append(f"{name}:{inner.lineno} imports {module}")
+    assert not problems, problems
+
+
+def test_only_the_adapters_import_filterpy_and_python_control():
+    problems = []
+    for path, tree in _modules():
+        name = ".".join(path.relative_to(PACKAGE).with_suffix("").parts)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                roots = [alias.name.split(".")[0] for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                roots = [(node.module or "").split(".")[0]]
+            else:
+                continue
+            if {"filterpy", "control"} & set(roots) and name not in THIRD_PARTY_MODELS:
+                problems.append(f"{name}:{node.lineno}")
+    assert not problems, problems
+
+
+def test_an_estimator_returning_the_wrong_shapes_is_caught(toy):
+    """The toy returns one (1, 1) Q for a batch of two runs: estimate() says so."""
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 500, n_runs=2, rng=0)
+    with pytest.raises(ModelError, match=r"method 'toy' returned Q of shape \(1, 1\), expected"):
+        estimate(model, z, method="toy")

@@ -70,7 +70,7 @@ def test_boundary_r_is_written_back_usable_and_re_tuning_is_a_fixed_point():
         if report.estimate.on_boundary:
             boundary += 1
             assert any(issubclass(w.category, BoundaryWarning) for w in caught)
-            assert any("R's eigenvalues were raised" in a for a in report.adjustments)
+            assert any("R was raised to R_FLOOR" in a for a in report.adjustments)
             assert "ON THE BOUNDARY" in report.estimate.summary()
         assert tuned.R[0, 0] > 0
         delta = np.abs(np.asarray(again.estimate.theta) - np.asarray(report.estimate.theta))

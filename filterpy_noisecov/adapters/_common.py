@@ -62,7 +62,7 @@ def run_for_tuning(
     """
     estimator = get(method)
     known = {"Q0": Q0, "R0": R0, "structure": structure, "P0": P0}
-    opts = make_options(method, options, tuning=known)
+    opts = make_options(method, options, tuning=known, sources=dict(vocabulary.sources))
     try:
         return estimator.run(model, Data(z, inputs, x0), opts)
     except IdentifiabilityError as exc:

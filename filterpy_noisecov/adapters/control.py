@@ -28,9 +28,9 @@ from .._model import (
     StructureSpec,
     resolve_structure,
 )
-from .._result import NoiseCovEstimate, _freeze
+from .._result import NoiseCovEstimate, freeze_arrays
 from .._tuning import TuningReport
-from .._validation import as_covariance
+from .._validation import as_covariance, as_float_array
 from ..exceptions import DimensionError, ModelError
 from ._common import TuningJob
 
@@ -53,6 +53,10 @@ STATESPACE_VOCABULARY = Vocabulary(
         "NaN marking the free entries>)"
     ),
     known="{symbol} known (r_structure=<the known R, no NaN>)",
+    sources=(
+        ("structure", "q_structure=... and r_structure=..."),
+        ("P0", "nothing: the filter starts from its steady state"),
+    ),
 )
 
 InputSpec = int | slice | Sequence[int | str] | None
@@ -224,7 +228,7 @@ class StateSpaceEstimate:
 
     def __post_init__(self) -> None:
         for name in ("Q", "R", "filter_gain", "predictor_gain", "prior_covariance", "sampled_Q"):
-            object.__setattr__(self, name, _freeze(getattr(self, name)))
+            object.__setattr__(self, name, freeze_arrays(getattr(self, name)))
 
     @property
     def estimate(self) -> NoiseCovEstimate:
@@ -273,18 +277,28 @@ class StateSpaceEstimate:
 
 
 def _as_response(
-    outputs: Any, inputs: ArrayLike | None, n_in: int
+    outputs: Any, inputs: ArrayLike | None, n_in: int, n_out: int
 ) -> tuple[FloatArray, FloatArray | None]:
+    """One log of outputs ``(N, p)`` (and the given inputs), from arrays or a TimeResponseData."""
+    u = None if inputs is None else as_float_array(inputs, "inputs")
     if hasattr(outputs, "outputs") and hasattr(outputs, "time"):
-        y = np.atleast_2d(np.asarray(outputs.outputs, dtype=np.float64)).T
-        u = None
-        if inputs is None and getattr(outputs, "inputs", None) is not None:
-            u = np.atleast_2d(np.asarray(outputs.inputs, dtype=np.float64)).T
+        y = np.atleast_2d(as_float_array(outputs.outputs, "outputs.outputs")).T
+        if u is None and getattr(outputs, "inputs", None) is not None:
+            u = np.atleast_2d(as_float_array(outputs.inputs, "outputs.inputs")).T
             if u.shape[1] != n_in:
                 u = None
-        return y, u if inputs is None else np.asarray(inputs, dtype=np.float64)
-    y = np.asarray(outputs, dtype=np.float64)
-    return y, None if inputs is None else np.asarray(inputs, dtype=np.float64)
+        return y, u
+    y = as_float_array(outputs, "outputs")
+    if y.ndim == 1 and n_out == 1:
+        y = y[:, None]  # a SISO log as a plain vector
+    if y.ndim != 2:
+        raise DimensionError(
+            f"outputs has shape {y.shape} but should be one log (n_samples, {n_out}); for a "
+            "batch of logs call estimate(model, outputs, ...) with model = "
+            "filterpy_noisecov.adapters.control.model_from_statespace(sys).model: one estimate "
+            "per run."
+        )
+    return y, u
 
 
 def estimate_statespace(
@@ -391,7 +405,7 @@ def _known_inputs(
     sm: StatespaceModel, sys: Any, outputs: Any, inputs: ArrayLike | None
 ) -> tuple[FloatArray, FloatArray | None]:
     """The outputs and, for systems with known inputs, those inputs (time-first)."""
-    y, u_all = _as_response(outputs, inputs, sys.ninputs)
+    y, u_all = _as_response(outputs, inputs, sys.ninputs, sys.noutputs)
     if not sm.control_indices:
         return y, None
     if u_all is None:

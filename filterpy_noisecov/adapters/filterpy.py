@@ -20,7 +20,7 @@ from .._identifiability import Hint, Vocabulary
 from .._linalg import FloatArray, project_psd
 from .._model import CovarianceStructure, LinearModel, NoiseStructure, StructureSpec
 from .._tuning import TuningReport, tuning_report
-from .._validation import as_float_array
+from .._validation import as_float_array, short_repr
 from ..estimators.cm import (
     cm_design,
     default_n_lags,
@@ -56,6 +56,12 @@ FILTER_VOCABULARY = Vocabulary(
         "NaN marking the free entries>)"
     ),
     known="{symbol} known (r_structure=<the known R, no NaN>)",
+    sources=(
+        ("Q0", "kf.Q"),
+        ("R0", "kf.R"),
+        ("structure", "q_structure=... and r_structure=..."),
+        ("P0", "kf.P, or the Saver's P_prior"),
+    ),
 )
 
 
@@ -109,10 +115,18 @@ def _matrix_attr(kf: Any, name: str, shape: tuple[int, int]) -> FloatArray:
         )
     arr = as_float_array(value, f"kf.{name}")
     if arr.ndim != 2:
+        if arr.ndim == 0 and shape[0] == shape[1]:
+            fix = (
+                f"filterpy adds a scalar {name} to every entry, so set "
+                f"kf.{name} = np.eye({shape[0]}) * {float(arr):g}"
+            )
+        elif arr.size == shape[0] * shape[1]:
+            fix = f"reshape it: kf.{name} = np.reshape(kf.{name}, {shape})"
+        else:
+            fix = f"give all {shape[0] * shape[1]} entries"
         raise DimensionError(
-            f"kf.{name} has {arr.ndim} dimension(s) (value {arr!r}) but must be a 2-D {shape} "
-            f"array: filterpy adds a scalar {name} to every entry, so set "
-            f"kf.{name} = np.eye({shape[0]}) * value."
+            f"kf.{name} has shape {arr.shape} (value {short_repr(arr.tolist())}) but must be a "
+            f"2-D {shape} array: {fix}."
         )
     if arr.shape != shape:
         raise DimensionError(f"kf.{name} has shape {arr.shape} but should be {shape}.")
@@ -201,14 +215,16 @@ def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
         arr = as_float_array(zs, name)
     else:
         arr = _rows(zs, dim, name)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[:, :, 0]
+    given = arr.shape
+    if arr.ndim == 3 and arr.shape[2] == 1 and arr.shape[1] == dim:
+        arr = arr[:, :, 0]  # (N, dim, 1) columns, as filterpy stores them
     if arr.ndim == 1 and dim == 1:
         arr = arr[:, None]
     if arr.ndim != 2 or arr.shape[1] != dim:
         raise DimensionError(
-            f"{name} has shape {arr.shape} but should be (n_samples, {dim}) (or a list of "
-            f"({dim}, 1) columns)."
+            f"{name} has shape {given} but should be one log (n_samples, {dim}) (or a list of "
+            f"({dim}, 1) columns); for a batch of logs call estimate(model, {name}, ...) with "
+            "model = model_from_filter(kf).model: one estimate per run."
         )
     if not np.all(np.isfinite(arr)):
         k = int(np.nonzero(~np.all(np.isfinite(arr), axis=1))[0][0])
@@ -259,7 +275,7 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
             )
         return x0, P0
     x_prior = getattr(zs, "x_prior", None)
-    if not x_prior:
+    if x_prior is None or len(x_prior) == 0:  # a list, or an array after saver.to_array()
         raise DataError(
             "zs is a Saver without the filter's priors (x_prior): a Saver filled by running the "
             "filter leaves kf.x at the final state, so the start of the log is unknown; save "
@@ -270,7 +286,10 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
     if x0.shape != (dim_x,):
         raise DimensionError(f"zs.x_prior[0] has {x0.size} entries but the filter has {dim_x}.")
     P_prior = getattr(zs, "P_prior", None)
-    P0 = as_float_array(P_prior[0] if P_prior else kf.P, "zs.P_prior[0]")
+    if P_prior is not None and len(P_prior) > 0:
+        P0 = as_float_array(P_prior[0], "zs.P_prior[0]")
+    else:
+        P0 = as_float_array(kf.P, "kf.P")
     return x0, P0
 
 

@@ -147,12 +147,14 @@ def make_options(
     given: Mapping[str, Any],
     *,
     tuning: Mapping[str, Any] | None = None,
+    sources: Mapping[str, str] | None = None,
 ) -> Options:
     """The options object of ``method`` from keyword arguments, checking every name.
 
     ``tuning`` holds what an adapter knows (``Q0``, ``R0``, ``structure``,
     ``P0``...): those the method takes are used, with the method's
-    :attr:`Options.TUNING` defaults, and the caller may not set them again.
+    :attr:`Options.TUNING` defaults, and the caller may not set them again
+    (``sources`` says where the adapter takes each of them from, for the message).
     A name no method takes, or one that belongs to another method, raises a
     :class:`ModelError` that says which method owns it.
     """
@@ -165,9 +167,13 @@ def make_options(
     if tuning is not None:
         taken = sorted(set(given) & {k for k in tuning if k in names})
         if taken:
+            where = sources or {}
+            spelled = "; ".join(
+                f"{name}: set {where[name]}" if name in where else name for name in taken
+            )
             raise ModelError(
-                f"option(s) {', '.join(taken)} come from the filter or system being tuned; "
-                "change them there instead of passing them."
+                f"option(s) {', '.join(taken)} come from the filter or system being tuned, not "
+                f"from keyword options ({spelled})."
             )
         values.update({k: v for k, v in tuning.items() if k in names})
     values.update(given)

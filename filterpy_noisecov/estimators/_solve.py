@@ -66,6 +66,22 @@ def _snap_to_cone(theta: FloatArray, structure: ResolvedStructure) -> FloatArray
     return theta
 
 
+def _warn_if_still_indefinite(structure: ResolvedStructure, theta: FloatArray, n_runs: int) -> None:
+    """An honest word when no PSD point of the structure was found (none may exist)."""
+    Q, R = structure.split(theta)
+    smallest = np.stack([min_eigenvalues(Q), min_eigenvalues(R)], axis=-1)
+    scale = np.stack([np.abs(Q).max(axis=(-1, -2)), np.abs(R).max(axis=(-1, -2))], axis=-1)
+    bad = np.any(smallest < -1e-9 * np.maximum(scale, 1e-300), axis=-1)
+    if np.any(bad):
+        warn(
+            f"the PSD-constrained estimate is still indefinite in {int(bad.sum())} of {n_runs} "
+            f"run(s) (smallest eigenvalues Q {smallest[bad, 0].min():.3g}, R "
+            f"{smallest[bad, 1].min():.3g}): no PSD matrix of the structure was found near the "
+            "data; check its fixed entries (they may leave no PSD matrix at all).",
+            IndefiniteEstimateWarning,
+        )
+
+
 class _Solution(NamedTuple):
     """The least-squares answer of every run, in scaled units."""
 
@@ -165,6 +181,7 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
         sol = psd_constrained_lstsq(A, rhs[indefinite], structure, theta_start=theta_u[indefinite])
         theta[indefinite] = _snap_to_cone(sol.theta, structure)
         converged[indefinite] = sol.converged
+        _warn_if_still_indefinite(structure, theta[indefinite], n_runs)
         if not np.all(sol.converged):
             warn(
                 f"the PSD-constrained least squares did not converge in "

@@ -222,6 +222,23 @@ def _warn_capped_burn_in(closed: FloatArray, burn: int) -> None:
         )
 
 
+def _check_refinement_options(o: CMOptions, refining: bool) -> None:
+    """max_iterations and tolerance steer the refinement: refuse them without it."""
+    changed = [
+        f"{name}={value!r}"
+        for name, value, default in (
+            ("max_iterations", o.max_iterations, DEFAULT_MAX_ITERATIONS),
+            ("tolerance", o.tolerance, DEFAULT_TOLERANCE),
+        )
+        if value != default
+    ]
+    if changed and not refining:
+        raise ModelError(
+            f"{' and '.join(changed)} steer(s) the refinement, which is off (refine=False: one "
+            "pass); pass refine=True as well, or drop them."
+        )
+
+
 def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     """The correlation method's entry function (see :func:`estimate_cm`)."""
     check_model(model)
@@ -288,6 +305,7 @@ class _Pass:
         fixed_burn = None if o.burn_in is None else check_count(o.burn_in, "burn_in", minimum=0)
         check_constraint(o.constraint)
         refining = check_refine(o.refine, z.ndim == 3)
+        _check_refinement_options(o, refining)
         recorded = {
             "n_lags": lags,
             "constraint": o.constraint,

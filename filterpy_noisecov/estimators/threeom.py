@@ -437,7 +437,7 @@ def _prior_advice(problem: Problem, x0: FloatArray, P0: FloatArray, R0: FloatArr
     if nis <= 1e4:
         return ""
     return (
-        f" (the first measurement is {np.sqrt(nis):.0f} standard deviations from the prior "
+        f" (the first measurement is {np.sqrt(nis):.3g} standard deviations from the prior "
         "x0, P0: give x0 near the first measurement or a much larger P0)"
     )
 

@@ -12,12 +12,13 @@ from .._autocovariance import lagged_products, streamed_autocovariance
 from .._files import read_data, read_model
 from .._identifiability import rank_test
 from .._innovations import innovation_chunk
-from .._linalg import SchurForm, project_psd, psd_factor, symmetric_basis
+from .._linalg import SchurForm, inverse_and_logdet, project_psd, psd_factor, symmetric_basis
 
 __all__ = [
     "SchurForm",
     "autocovariance_module",
     "innovation_chunk",
+    "inverse_and_logdet",
     "lagged_products",
     "project_psd",
     "psd_factor",
