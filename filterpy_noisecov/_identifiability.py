@@ -266,6 +266,10 @@ def _thinner_g_candidates(
     Qs, Rs = structure.Q, structure.R
     if Qs.kind not in ("full", "diagonal") or Qs.size < 2 or model.is_time_varying:
         return []
+    m = Qs.size - 1
+    count = (m * (m + 1) // 2 if Qs.kind == "full" else m) + Rs.n_parameters
+    if count > counting_bound(model.n_states, model.n_outputs):
+        return []  # still too many for any design: not built (full Q is O(m^4) to build)
     out: list[Candidate] = []
     for dropped in range(Qs.size):
         keep = [i for i in range(Qs.size) if i != dropped]

@@ -14,6 +14,7 @@ from ._validation import as_float_array, as_matrix, readonly, short_repr
 from .exceptions import DataError, DimensionError, ModelError
 
 __all__ = [
+    "MAX_BASIS_BYTES",
     "MAX_MODEL_ENTRY",
     "CovarianceStructure",
     "LinearModel",
@@ -24,6 +25,10 @@ __all__ = [
     "resolve_noise_structure",
     "resolve_structure",
 ]
+
+
+#: The largest basis of a full structure built: beyond, the CM design cannot fit in memory.
+MAX_BASIS_BYTES = 2**29
 
 
 @dataclass(frozen=True, eq=False, init=False)
@@ -358,6 +363,15 @@ class CovarianceStructure:
     @classmethod
     def full(cls, size: int, symbol: str) -> CovarianceStructure:
         """Every entry of the symmetric matrix is free (``m(m+1)/2`` parameters)."""
+        k = size * (size + 1) // 2
+        if k * size * size * 8 > MAX_BASIS_BYTES:
+            raise ModelError(
+                f"a full {size} x {size} {symbol} has {k} parameters; its basis alone would take "
+                f"{k * size * size * 8 / 2**30:.1f} GiB (limit {MAX_BASIS_BYTES / 2**30:.1f} "
+                f"GiB), and its design far more: use a diagonal {symbol} "
+                f"(NoiseStructure({symbol}='diagonal'); {symbol.lower()}_structure='diagonal' in "
+                "the adapters) or a few basis matrices."
+            )
         basis, pairs = symmetric_basis(size)
         names = tuple(f"{symbol}[{i},{j}]" for i, j in pairs)
         return cls(readonly(basis), readonly(np.zeros((size, size))), names, "full")

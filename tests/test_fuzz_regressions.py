@@ -18,6 +18,7 @@ from filterpy_noisecov import (
     CovarianceStructure,
     DivergenceError,
     DivergenceWarning,
+    IdentifiabilityError,
     IndefiniteEstimateWarning,
     LinearModel,
     ModelError,
@@ -220,3 +221,27 @@ def test_an_indefinite_recursive_estimate_is_moved_onto_the_cone_and_said_so():
         _assert_psd(result.R[run], f"R[{run}]")
         assert result.Q[run, 0, 0] == 2.0 and result.R[run, 0, 0] == 2.0
     assert np.any(result.on_boundary) and "moved onto the PSD cone" in result.notes[0]
+
+
+def test_a_hundred_state_full_q_is_refused_without_building_every_candidate():
+    """n = 100, one output, full Q: the counting bound refuses it; the candidate fixes
+    (drop one noise input) are not built when they cannot pass (that took 38 GB)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    model = LinearModel(np.diag(rng.uniform(-0.9, 0.9, 100)), rng.standard_normal((1, 100)))
+    tracemalloc.start()
+    try:
+        with pytest.raises(IdentifiabilityError, match="At most n\\*p"):
+            estimate(model, rng.standard_normal((1000, 1)), Q0=np.eye(100), R0=np.eye(1))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2**30  # the one full basis (0.4 GB) and nothing per candidate
+
+
+def test_a_full_structure_too_big_to_build_is_refused_with_its_size():
+    model = LinearModel(np.eye(200) * 0.5, np.ones((1, 200)))
+    with pytest.raises(ModelError, match=r"full 200 x 200 Q has 20100 parameters.*GiB"):
+        z = np.random.default_rng(0).standard_normal((1000, 1))
+        estimate(model, z, filter_gain=np.zeros((200, 1)))

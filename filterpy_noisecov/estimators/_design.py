@@ -51,13 +51,22 @@ DEFAULT_RANK_RTOL = 1e-9
 
 def observability_index(model: LinearModel) -> int | None:
     """Smallest ``nu`` with ``rank [H; H F; ...; H F^(nu-1)] = n`` (``None`` if unobservable)."""
-    n = model.n_states
+    n, p = model.n_states, model.n_outputs
     blocks = [model.H]
-    for nu in range(1, n + 1):
-        if np.linalg.matrix_rank(np.vstack(blocks)) == n:
-            return nu
+    for _ in range(n - 1):
         blocks.append(blocks[-1] @ model.F)
-    return None
+    stacked = np.vstack(blocks)
+
+    def full_rank(nu: int) -> bool:
+        return bool(np.linalg.matrix_rank(stacked[: nu * p]) == n)
+
+    if not full_rank(n):
+        return None
+    low, high = 0, n  # the rank grows with nu: bisect (log n rank tests, not n)
+    while high - low > 1:
+        mid = (low + high) // 2
+        low, high = (low, mid) if full_rank(mid) else (mid, high)
+    return high
 
 
 def default_n_lags(model: LinearModel) -> int:
