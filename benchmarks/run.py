@@ -21,6 +21,7 @@ import bench_cm
 import bench_peers
 import bench_scale
 import bench_threeom
+import bench_tuning
 
 BENCHMARKS = {
     "cm_core": bench_cm,
@@ -28,6 +29,7 @@ BENCHMARKS = {
     "accuracy": bench_accuracy,
     "peers": bench_peers,
     "scale": bench_scale,
+    "tuning": bench_tuning,
 }
 
 
