@@ -9,7 +9,7 @@ from numpy.typing import ArrayLike
 
 from ._model import LinearModel
 from ._result import NoiseCovEstimate
-from ._validation import as_time_series
+from ._validation import batch_size
 from .estimators import cm as _cm  # noqa: F401 - registers "cm"
 from .estimators import threeom as _threeom  # noqa: F401 - registers "threeom" and "ekf"
 from .estimators._registry import Data, get, make_options, methods
@@ -86,8 +86,7 @@ def estimate(
     """
     estimator = get(method)
     result = estimator.run(model, Data(measurements, inputs, x0), make_options(method, options))
-    z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
-    _check_shapes(estimator.name, result, model, z.shape[0] if z.ndim == 3 else None)
+    _check_shapes(estimator.name, result, model, batch_size(measurements, model.n_outputs))
     return result
 
 

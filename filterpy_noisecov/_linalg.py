@@ -119,24 +119,34 @@ def inverse_and_logdet(matrices: FloatArray) -> tuple[FloatArray, FloatArray, Fl
         regular = (sign != 0) & np.isfinite(logdet)
         eye = np.broadcast_to(np.eye(size), matrices.shape)
         inv = np.linalg.inv(np.where(regular[..., None, None], matrices, eye))
-    else:
-        with np.errstate(all="ignore"):
-            unit = np.abs(matrices).max(axis=(-1, -2))
-            unit = np.where((unit > 0) & np.isfinite(unit), unit, 1.0)
-            m = matrices / unit[..., None, None]
-            if size == 1:
-                det_u = m[..., 0, 0]
-                adjugate = np.ones_like(m)
-            else:
-                a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-                det_u = a * d - b * c
-                adjugate = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2)
-            inv = adjugate / (det_u * unit)[..., None, None]
-            logdet = np.log(np.abs(det_u)) + size * np.log(unit)
-        sign = np.sign(det_u)
-        regular = (det_u != 0) & np.isfinite(det_u) & np.all(np.isfinite(inv), axis=(-1, -2))
+        inv = np.where(regular[..., None, None], inv, np.nan)
+        return np.asarray(inv), np.asarray(logdet), np.asarray(np.where(regular, sign, 0.0))
+    with np.errstate(all="ignore"):
+        inv, det = _small_inverse(matrices)
+        fine = np.isfinite(det) & (det != 0)
+        if np.all(fine) and np.all(np.isfinite(inv)):  # the hot path of the recursions
+            return inv, np.log(np.abs(det)), np.sign(det)
+        # Rare: singular, non-finite or beyond float64 unscaled; scale by the largest entry.
+        unit = np.abs(matrices).max(axis=(-1, -2))
+        unit = np.where((unit > 0) & np.isfinite(unit), unit, 1.0)
+        inv, det = _small_inverse(matrices / unit[..., None, None])
+        inv = inv / unit[..., None, None]
+        logdet = np.log(np.abs(det)) + size * np.log(unit)
+        regular = (det != 0) & np.isfinite(det) & np.all(np.isfinite(inv), axis=(-1, -2))
     inv = np.where(regular[..., None, None], inv, np.nan)
-    return np.asarray(inv), np.asarray(logdet), np.asarray(np.where(regular, sign, 0.0))
+    return np.asarray(inv), np.asarray(logdet), np.asarray(np.where(regular, np.sign(det), 0.0))
+
+
+def _small_inverse(matrices: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Closed-form inverse and determinant of a stack of 1 x 1 or 2 x 2 matrices."""
+    if matrices.shape[-1] == 1:
+        det = matrices[..., 0, 0]
+        return np.asarray(1.0 / matrices), np.asarray(det)
+    a, b = matrices[..., 0, 0], matrices[..., 0, 1]
+    c, d = matrices[..., 1, 0], matrices[..., 1, 1]
+    det = a * d - b * c
+    adjugate = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2)
+    return np.asarray(adjugate / det[..., None, None]), np.asarray(det)
 
 
 class SchurForm:

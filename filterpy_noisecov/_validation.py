@@ -23,11 +23,13 @@ __all__ = [
     "as_float_array",
     "as_matrix",
     "as_time_series",
+    "batch_size",
     "check_count",
     "check_finite",
     "check_informative",
     "data_scale",
     "readonly",
+    "root_mean_square",
     "short_repr",
 ]
 
@@ -198,8 +200,7 @@ def as_time_series(
     array = as_float_array(value, name)
     if array.ndim == 1 and n_channels == 1:
         array = array[:, None]
-    columns = n_channels > 1 or isinstance(value, (list, tuple))
-    if array.ndim == 3 and array.shape[-2:] == (n_channels, 1) and columns:
+    if _is_column_log(value, array.shape, n_channels):
         array = array[:, :, 0]  # a filterpy-style log: a list of (p, 1) columns
     if array.ndim not in (2, 3) or array.shape[-1] != n_channels:
         raise DimensionError(
@@ -222,6 +223,29 @@ def as_time_series(
     return array
 
 
+def _is_column_log(value: object, shape: tuple[int, ...], n_channels: int) -> bool:
+    """``(N, p, 1)``: a list of ``(p, 1)`` columns, not a batch (ambiguous for p = 1 arrays)."""
+    columns = n_channels > 1 or isinstance(value, (list, tuple))
+    return len(shape) == 3 and tuple(shape[-2:]) == (n_channels, 1) and columns
+
+
+def batch_size(value: ArrayLike, n_channels: int) -> int | None:
+    """How many runs :func:`as_time_series` reads from ``value`` (None: one log), no copy."""
+    shape = np.shape(value)
+    if len(shape) != 3 or _is_column_log(value, shape, n_channels):
+        return None
+    return int(shape[0])
+
+
+#: Samples per block when a whole-log check would otherwise make (N, p) temporaries.
+TIME_BLOCK = 2**16
+
+
+def _time_blocks(lead: FloatArray) -> list[FloatArray]:
+    """Views of ``(runs, N, p)`` data in blocks of :data:`TIME_BLOCK` samples."""
+    return [lead[:, k : k + TIME_BLOCK] for k in range(0, lead.shape[1], TIME_BLOCK)]
+
+
 def check_informative(z: FloatArray, name: str) -> None:
     """Refuse a measurement channel that never changes within a log (a dead sensor).
 
@@ -231,7 +255,11 @@ def check_informative(z: FloatArray, name: str) -> None:
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
     if lead.shape[1] < 2:
         return  # one sample: too short, which the estimators say in their own terms
-    constant = np.all(lead == lead[:, :1], axis=1)  # (runs, channels)
+    constant = np.ones((lead.shape[0], lead.shape[2]), dtype=bool)  # (runs, channels)
+    for block in _time_blocks(lead):  # block by block: real logs stop after the first
+        constant &= np.all(block == lead[:, :1], axis=1)
+        if not constant.any():
+            break
     if np.any(constant):
         run, channel = (int(i) for i in np.argwhere(constant)[0])
         where = f" in run {run}" if z.ndim == 3 else ""
@@ -248,7 +276,26 @@ DATA_RANGE = 2.0**160
 MIN_RMS, MAX_RMS = 1e-150, 1e150
 
 
-def data_scale(z: FloatArray) -> float:
+def root_mean_square(z: FloatArray) -> float:
+    """RMS of every entry, scaled by the largest so squares cannot overflow, in time blocks
+    (no ``(N, p)`` temporary for a long log). Non-finite data give a non-finite value."""
+    if z.size == 0:
+        return 0.0
+    lead = z.reshape(-1, z.shape[-2], z.shape[-1])
+    blocks = _time_blocks(lead)
+    with np.errstate(over="ignore", invalid="ignore"):
+        top = max(max(abs(float(b.max())), abs(float(b.min()))) for b in blocks)
+        if top == 0.0 or not np.isfinite(top):
+            return float(top)
+        if 1e-100 < top < 1e100:  # squares stay inside float64 as they are
+            unit, scaled = 1.0, blocks
+        else:
+            unit, scaled = top, [b / top for b in blocks]
+        squares = sum(float(np.einsum("rnp,rnp->", b, b)) for b in scaled)
+    return unit * float(np.sqrt(squares / z.size))
+
+
+def data_scale(z: FloatArray, rms: float | None = None) -> float:
     """A power of two near the RMS of ``z`` when squares of the data would leave float64.
 
     The estimators divide the data by it and multiply the covariances back by
@@ -256,10 +303,9 @@ def data_scale(z: FloatArray) -> float:
     change, and autocovariances of data near 1e154 or 1e-154 no longer
     overflow or underflow. 1.0 for data in the normal range.
     """
-    top = float(np.max(np.abs(z), initial=0.0))
-    if top == 0.0:
+    rms = root_mean_square(z) if rms is None else rms
+    if rms == 0.0:
         return 1.0
-    rms = top * float(np.sqrt(np.mean((z / top) ** 2)))
     if 1.0 / DATA_RANGE <= rms <= DATA_RANGE:
         return 1.0
     if not MIN_RMS <= rms <= MAX_RMS:

@@ -74,11 +74,12 @@ def bartlett_parameter_covariance(
     runs = theta.shape[0]
     cov_b = np.empty((runs, n_lags, p * p, n_lags, p * p))
     for i in range(n_lags):
-        for j in range(n_lags):
+        for j in range(i, n_lags):  # Cov(b_j, b_i) = Cov(b_i, b_j)^T: half the work
             block = np.einsum("rmac,rmbd->rabcd", at(i - j), at(0)) + np.einsum(
                 "rmad,rmbc->rabcd", at(i), at(-j)
             )
             cov_b[:, i, :, j, :] = block.reshape(runs, p * p, p * p)
+            cov_b[:, j, :, i, :] = np.swapaxes(cov_b[:, i, :, j, :], -1, -2)
     cov_b = cov_b.reshape(runs, n_lags * p * p, n_lags * p * p) / max(n_used, 1)
     pinv = np.linalg.pinv(design)
     cov = pinv @ cov_b @ pinv.T

@@ -39,6 +39,7 @@ from .._validation import (
     check_count,
     check_informative,
     data_scale,
+    root_mean_square,
 )
 from .._warnings import warn
 from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
@@ -190,12 +191,12 @@ def resolve_gain(
 MAX_START_ERROR = 1e10
 
 
-def _check_start(model: LinearModel, z: FloatArray, u: FloatArray, start: FloatArray) -> None:
+def _check_start(
+    model: LinearModel, z: FloatArray, u: FloatArray, start: FloatArray, rms: float
+) -> None:
     """Refuse an x0 so far from the data that its start-up transient would swamp the log."""
     first = z[..., 0, :] - start @ model.H.T - u[..., 0, :] @ model.D.T
-    top = float(np.max(np.abs(z), initial=0.0))
     with np.errstate(over="ignore", invalid="ignore"):
-        rms = top * float(np.sqrt(np.mean((z / top) ** 2))) if top > 0 else 0.0
         worst = float(np.max(np.abs(first), initial=0.0))
     if not np.isfinite(worst) or worst > MAX_START_ERROR * max(rms, np.finfo(float).tiny):
         raise DataError(
@@ -297,8 +298,9 @@ class _Pass:
         """Check the inputs and the options, and scale data near the ends of float64."""
         u = as_inputs(model, data.inputs, z)
         start = as_initial_state(model, data.x0, z.shape[:-2])
-        _check_start(model, z, u, start)
-        scale = data_scale(z)
+        rms = root_mean_square(z)  # once: both checks below need it
+        _check_start(model, z, u, start, rms)
+        scale = data_scale(z, rms)
         if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
             z, u, start = z / scale, u / scale, start / scale
         lags = default_n_lags(model) if o.n_lags is None else check_lags(o.n_lags)
