@@ -58,13 +58,16 @@ def bartlett_parameter_covariance(
     g, p = model.n_noise, model.n_outputs
     reach = tail + n_lags
     mapping = AutocovarianceMap(model, filter_gain, reach + 1)
-    basis_q, _ = symmetric_basis(g)
-    basis_r, _ = symmetric_basis(p)
-    C_q, C_r = mapping(basis_q, basis_r)  # autocovariances of each symmetric basis matrix
     Q, R = structure.split(theta)
-    vech_q = _vech(project_psd(Q))
-    vech_r = _vech(project_psd(R))
-    C = np.einsum("ri,ilab->rlab", vech_q, C_q) + np.einsum("ri,ilab->rlab", vech_r, C_r)
+    Q, R = project_psd(Q), project_psd(R)
+    if theta.shape[0] <= (g * (g + 1) + p * (p + 1)) // 2:  # fewer runs than basis matrices
+        C_q, C_r = mapping(Q, R)  # the autocovariances of each run's own Q and R
+        C = C_q + C_r
+    else:  # many runs (Monte Carlo): those of each basis matrix, then combined per run
+        basis_q, _ = symmetric_basis(g)
+        basis_r, _ = symmetric_basis(p)
+        C_q, C_r = mapping(basis_q, basis_r)
+        C = np.einsum("ri,ilab->rlab", _vech(Q), C_q) + np.einsum("ri,ilab->rlab", _vech(R), C_r)
     ext = np.concatenate([np.swapaxes(C[:, :0:-1], -1, -2), C], axis=1)  # lags -reach..reach
 
     def at(offset: int) -> FloatArray:
