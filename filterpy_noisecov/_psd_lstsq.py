@@ -68,6 +68,16 @@ def _bounds(structure: ResolvedStructure) -> FloatArray | None:
     return np.asarray(lower)
 
 
+_Parts = tuple[tuple[CovarianceStructure, slice], ...]
+
+
+def _parts(structure: ResolvedStructure) -> _Parts:
+    """The structures with free parameters and their slices of ``theta``."""
+    k_q = structure.Q.n_parameters
+    both = ((structure.Q, slice(0, k_q)), (structure.R, slice(k_q, None)))
+    return tuple((s, sl) for s, sl in both if s.n_parameters)
+
+
 @dataclass(frozen=True, eq=False)
 class _Barrier:
     """The log-barrier problem of one run in column-scaled coordinates ``phi = theta * scale``."""
@@ -75,16 +85,11 @@ class _Barrier:
     A: FloatArray
     rhs: FloatArray
     scale: FloatArray
-    parts: tuple[tuple[CovarianceStructure, slice], ...]
+    parts: _Parts
 
     @classmethod
     def of(cls, design: FloatArray, rhs: FloatArray, structure: ResolvedStructure) -> _Barrier:
-        k_q = structure.Q.n_parameters
-        parts = tuple(
-            (s, sl)
-            for s, sl in ((structure.Q, slice(0, k_q)), (structure.R, slice(k_q, None)))
-            if s.n_parameters
-        )
+        parts = _parts(structure)
         scale = np.linalg.norm(design, axis=0)
         return cls(design / scale, rhs, scale, parts)
 
@@ -141,9 +146,7 @@ def _positive_definite(matrices: list[FloatArray]) -> bool:
     return True
 
 
-def _interior(
-    parts: tuple[tuple[CovarianceStructure, slice], ...], theta_start: FloatArray
-) -> FloatArray | None:
+def _interior(parts: _Parts, theta_start: FloatArray) -> FloatArray | None:
     """A point with every ``M(theta)`` positive definite, or ``None`` if none is found.
 
     First the PSD projection of the start lifted by a small multiple of I (close to the
@@ -183,12 +186,7 @@ def onto_cone(
     estimator without a constraint it is the honest PSD answer nearest along that line.
     Returns the moved ``theta`` and which runs moved; a run with neither anchor stays.
     """
-    k_q = structure.Q.n_parameters
-    parts = tuple(
-        (s, sl)
-        for s, sl in ((structure.Q, slice(0, k_q)), (structure.R, slice(k_q, None)))
-        if s.n_parameters
-    )
+    parts = _parts(structure)
 
     def psd(candidate: FloatArray) -> bool:
         return all(float(min_eigenvalues(s.matrix(candidate[sl]))) >= 0 for s, sl in parts)
@@ -277,7 +275,6 @@ def psd_constrained_lstsq(
     if k <= BARRIER_MAX_PARAMETERS:
         return _barrier_runs(design, rhs, structure, theta_start, rtol, max_iter)
     solution = _admm(design, rhs, structure, theta_start, rtol, max_iter)
-    solution = solution._replace(theta=onto_cone(solution.theta, structure, theta_start)[0])
     if not np.all(solution.converged):
         theta, converged = solution.theta.copy(), solution.converged.copy()
         for run in np.nonzero(~converged)[0]:  # slow but sure for the runs ADMM left behind
@@ -310,7 +307,7 @@ def _barrier_runs(
     if not missing:
         return ConstrainedSolution(theta, converged, 0)
     sub = _admm(design, rhs[missing], structure, theta_start[missing], rtol, max_iter)
-    theta[missing] = onto_cone(sub.theta, structure, theta_start[missing])[0]
+    theta[missing] = sub.theta
     converged[missing] = sub.converged
     return ConstrainedSolution(theta, converged, sub.iterations)
 
@@ -323,7 +320,8 @@ def _admm(
     rtol: float,
     max_iter: int,
 ) -> ConstrainedSolution:
-    """ADMM on the splitting Z = (Q(theta), R(theta)) (see the module docstring)."""
+    """ADMM on the splitting Z = (Q(theta), R(theta)) (see the module docstring), its
+    answer pulled onto the cone (:func:`onto_cone`)."""
     n_runs, k = theta_start.shape
     scale_cols = np.linalg.norm(design, axis=0)
     scaled = design / scale_cols
@@ -379,4 +377,6 @@ def _admm(
         shrink = dual > 10.0 * primal
         rho = np.where(grow, 2.0 * rho, np.where(shrink, 0.5 * rho, rho))
         U = np.where(grow[:, None], 0.5 * U, np.where(shrink[:, None], 2.0 * U, U))
-    return ConstrainedSolution(phi / scale_cols, converged, iterations)
+    # Feasible to rtol only: pulled onto the cone so the answer is PSD, not nearly so.
+    theta = onto_cone(phi / scale_cols, structure, theta_start)[0]
+    return ConstrainedSolution(theta, converged, iterations)
