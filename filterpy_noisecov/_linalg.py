@@ -28,6 +28,7 @@ __all__ = [
     "project_psd",
     "psd_factor",
     "right_multiply",
+    "smallest_eigenvalues",
     "spectral_radius",
     "symmetric_basis",
 ]
@@ -103,6 +104,17 @@ def min_eigenvalues(matrices: FloatArray) -> FloatArray:
         smallest = 0.5 * (a + d) - np.hypot(0.5 * (a - d), b)
         return np.asarray(smallest * unit, dtype=np.float64)
     return np.asarray(np.linalg.eigvalsh(sym)[..., 0], dtype=np.float64)
+
+
+def smallest_eigenvalues(Q: FloatArray, R: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The smallest eigenvalue of each ``Q`` and ``R`` in two stacks, ``(..., 2)``, and the
+    same relative to each matrix's largest entry (the test for "indefinite")."""
+    smallest = np.stack([min_eigenvalues(Q), min_eigenvalues(R)], axis=-1)
+    scale = np.stack(
+        [np.abs(Q).max(axis=(-1, -2), initial=0.0), np.abs(R).max(axis=(-1, -2), initial=0.0)],
+        axis=-1,
+    )
+    return smallest, smallest / np.maximum(scale, 1e-300)
 
 
 def inverse_and_logdet(matrices: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -11,7 +11,7 @@ import scipy.linalg
 from .._arguments import closed_loop_matrix
 from .._batching import Batch
 from .._gain import burn_in_for
-from .._linalg import FloatArray, boundary_mask, min_eigenvalues, project_psd
+from .._linalg import FloatArray, boundary_mask, project_psd, smallest_eigenvalues
 from .._model import LinearModel, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
 from .._result import BoolArray, CMEstimate
@@ -68,10 +68,8 @@ def _snap_to_cone(theta: FloatArray, structure: ResolvedStructure) -> FloatArray
 
 def _warn_if_still_indefinite(structure: ResolvedStructure, theta: FloatArray, n_runs: int) -> None:
     """An honest word when no PSD point of the structure was found (none may exist)."""
-    Q, R = structure.split(theta)
-    smallest = np.stack([min_eigenvalues(Q), min_eigenvalues(R)], axis=-1)
-    scale = np.stack([np.abs(Q).max(axis=(-1, -2)), np.abs(R).max(axis=(-1, -2))], axis=-1)
-    bad = np.any(smallest < -1e-9 * np.maximum(scale, 1e-300), axis=-1)
+    smallest, relative = smallest_eigenvalues(*structure.split(theta))
+    bad = np.any(relative < -1e-9, axis=-1)
     if np.any(bad):
         warn(
             f"the PSD-constrained estimate is still indefinite in {int(bad.sum())} of {n_runs} "
@@ -168,13 +166,8 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
     col = np.linalg.norm(A, axis=0)
     q_fac, r_fac = np.linalg.qr(A / col)
     theta_u = scipy.linalg.solve_triangular(r_fac, q_fac.T @ rhs.T).T / col
-    Q_u, R_u = structure.split(theta_u)
-    mins = np.stack([min_eigenvalues(Q_u), min_eigenvalues(R_u)], axis=-1)
-    scale = np.stack(
-        [np.abs(Q_u).max(axis=(-1, -2), initial=0.0), np.abs(R_u).max(axis=(-1, -2), initial=0.0)],
-        axis=-1,
-    )
-    indefinite = np.any(mins < -1e-12 * np.maximum(scale, 1e-300), axis=-1)
+    mins, relative = smallest_eigenvalues(*structure.split(theta_u))
+    indefinite = np.any(relative < -1e-12, axis=-1)
     theta = theta_u.copy()
     converged = np.ones(n_runs, dtype=bool)
     if constraint == "psd" and np.any(indefinite):

@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike
 from .._arguments import as_initial_state, as_inputs
 from .._batching import Batch
 from .._gain import usable_filter
-from .._linalg import FloatArray, boundary_mask, min_eigenvalues
+from .._linalg import FloatArray, boundary_mask, smallest_eigenvalues
 from .._model import (
     LinearModel,
     NoiseStructure,
@@ -531,12 +531,8 @@ def _onto_cone(
     """An indefinite estimate (possible when fixed entries or linear coordinates do not keep
     Q, R PSD) moved onto the PSD cone within the structure, with a warning and a note."""
     alive = ~diverged[:, None, None]  # a diverged run's NaN would stop LAPACK
-    smallest = np.stack(
-        [min_eigenvalues(np.where(alive, Q, 0.0)), min_eigenvalues(np.where(alive, R, 0.0))],
-        axis=-1,
-    )
-    scale = np.stack([np.abs(Q).max(axis=(1, 2)), np.abs(R).max(axis=(1, 2))], axis=-1)
-    indefinite = np.any(smallest < -1e-12 * scale, axis=-1) & ~diverged
+    smallest, relative = smallest_eigenvalues(np.where(alive, Q, 0.0), np.where(alive, R, 0.0))
+    indefinite = np.any(relative < -1e-12, axis=-1) & ~diverged
     if not np.any(indefinite):
         return Q, R, entries, ()
     moved, pulled = onto_cone(entries[indefinite], structure, entries[indefinite])
