@@ -287,11 +287,12 @@ def root_mean_square(z: FloatArray) -> float:
         top = max(max(abs(float(b.max())), abs(float(b.min()))) for b in blocks)
         if top == 0.0 or not np.isfinite(top):
             return float(top)
-        if 1e-100 < top < 1e100:  # squares stay inside float64 as they are
-            unit, scaled = 1.0, blocks
-        else:
-            unit, scaled = top, [b / top for b in blocks]
-        squares = sum(float(np.einsum("rnp,rnp->", b, b)) for b in scaled)
+        unit = 1.0 if 1e-100 < top < 1e100 else top  # squares stay inside float64
+        # One block at a time (b / 1.0 would copy the whole log at once if not lazy).
+        squares = sum(
+            float(np.einsum("rnp,rnp->", b, b)) if unit == 1.0 else float(np.sum((b / unit) ** 2))
+            for b in blocks
+        )
     return unit * float(np.sqrt(squares / z.size))
 
 

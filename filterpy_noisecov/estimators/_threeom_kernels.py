@@ -290,7 +290,7 @@ def _reason(
     return "unknown"
 
 
-def freeze_arrays(bad: BoolArray, new: State, old: State) -> State:
+def _freeze_diverged(bad: BoolArray, new: State, old: State) -> State:
     """Keep the previous values of the runs that just diverged (others move on)."""
 
     def pick(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -411,7 +411,7 @@ def run_recursion(
                 diverged_at[r] = step
                 one = State(*(a[r] for a in predicted))
                 reasons[r] = _reason(one, float(inc.sign[r]), Q[r], H, G, float(band[r]))
-            predicted = freeze_arrays(diverged_at >= 0, predicted, state)
+            predicted = _freeze_diverged(diverged_at >= 0, predicted, state)
         if step == n_samples - 1:  # the innovation covariance of the last measurement
             with np.errstate(all="ignore"):  # a diverged run's NaN stays NaN, silently
                 S_last = np.where(
