@@ -10,14 +10,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._arguments import check_filter_gain, closed_loop_matrix
-from ._innovations import innovation_chunk
+from ._filters import innovation_filter
+from ._innovations import chunk_length
 from ._linalg import FloatArray, SchurForm
 from ._model import LinearModel
+from ._threads import blas_limited
 from ._validation import as_covariance, as_float_array, check_count, data_scale
 from .exceptions import DataError, DimensionError
 
 __all__ = [
-    "CHUNK_ELEMENTS",
     "AutocovarianceMap",
     "check_lags",
     "lagged_products",
@@ -109,10 +110,7 @@ def lagged_sums(e: FloatArray, offset: int, n_lags: int) -> FloatArray:
     return out
 
 
-#: Elements (runs x samples x states) per chunk of the streamed innovation filter.
-CHUNK_ELEMENTS = 2**20
-
-
+@blas_limited
 def streamed_autocovariance(
     model: LinearModel,
     z: FloatArray,
@@ -131,18 +129,15 @@ def streamed_autocovariance(
     """
     n_samples = z.shape[-2]
     lead = z.shape[:-2]
-    runs = int(np.prod(lead)) if lead else 1
-    chunk = max(256, CHUNK_ELEMENTS // max(runs * max(model.n_states, model.n_outputs), 1))
-    schur = SchurForm(closed_loop_matrix(model, filter_gain))
+    chunk = chunk_length(model, z)
+    kernel = innovation_filter(model, filter_gain)
     p = model.n_outputs
     sums = np.zeros((*lead, n_lags, p, p))
     prev = np.zeros((*lead, 0, p))
-    state = x0
+    state = kernel.start(x0)
     for start in range(0, n_samples, chunk):
         stop = min(start + chunk, n_samples)
-        e, state = innovation_chunk(
-            model, z[..., start:stop, :], filter_gain, u[..., start:stop, :], state, schur
-        )
+        e, state = kernel.run(z[..., start:stop, :], u[..., start:stop, :], state)
         if stop <= burn_in:
             continue
         ext = np.concatenate([prev, e[..., max(burn_in - start, 0) :, :]], axis=-2)

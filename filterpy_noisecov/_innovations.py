@@ -6,11 +6,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._arguments import as_initial_state, as_inputs, check_filter_gain
-from ._linalg import FloatArray, SchurForm, right_multiply
+from ._filters import innovation_filter
+from ._linalg import FloatArray
 from ._model import LinearModel
+from ._threads import blas_limited
 from ._validation import as_time_series
 
-__all__ = ["innovation_chunk", "innovations"]
+__all__ = ["CHUNK_ELEMENTS", "chunk_length", "filtered_innovations", "innovations"]
 
 
 def innovations(
@@ -27,8 +29,10 @@ def innovations(
     ``x[k+1|k] = F x[k|k] + B u[k]`` from the prior ``x[0|-1] = x0``, i.e. the
     first innovation is ``z[0] - H x0 - D u[0]`` (filterpy's
     ``update_steadystate`` then ``predict_steadystate``). The whole log is
-    processed as one linear recursion (Schur form plus ``lfilter``), with no
-    Python loop over samples, and a leading batch axis runs many logs at once.
+    processed in chunks by linear filters (``lfilter`` on transfer functions for
+    small models, the Schur-form recursion otherwise; see
+    :mod:`filterpy_noisecov._filters`), with no Python loop over samples and
+    bounded temporaries, and a leading batch axis runs many logs at once.
 
     Parameters
     ----------
@@ -59,27 +63,33 @@ def innovations(
     L = check_filter_gain(model, filter_gain)
     u = as_inputs(model, inputs, z)
     start = as_initial_state(model, x0, z.shape[:-2])
-    return innovation_chunk(model, z, L, u, start)[0]
+    return filtered_innovations(model, z, L, u, start)
 
 
-def innovation_chunk(
-    model: LinearModel,
-    z: FloatArray,
-    filter_gain: FloatArray,
-    u: FloatArray,
-    x0: FloatArray,
-    schur: SchurForm | None = None,
-) -> tuple[FloatArray, FloatArray]:
-    """Innovations of one stretch of data and the prior state after it (to continue)."""
-    Kp = model.F @ filter_gain
-    Fbar = model.F - Kp @ model.H
-    schur = SchurForm(Fbar) if schur is None else schur
-    drive = right_multiply(z, Kp.T)
-    if model.n_inputs:
-        drive = drive + right_multiply(u, (model.B - Kp @ model.D).T)
-    x_prior = schur.recursion(drive, x0)
-    e = z - right_multiply(x_prior, model.H.T)
-    if model.n_inputs:
-        e = e - right_multiply(u, model.D.T)
-    x_next = x_prior[..., -1, :] @ Fbar.T + drive[..., -1, :]
-    return np.asarray(e), np.asarray(x_next)
+#: Elements (runs x samples x channels) per chunk of a pass over a log: bounds the
+#: temporaries of the filter whatever the log's length.
+CHUNK_ELEMENTS = 2**20
+
+
+def chunk_length(model: LinearModel, z: FloatArray) -> int:
+    """Samples per chunk for a pass over ``z`` (at least 256)."""
+    runs = int(np.prod(z.shape[:-2])) if z.ndim > 2 else 1
+    width = max(model.n_states, model.n_outputs, 1)
+    return max(256, CHUNK_ELEMENTS // max(runs * width, 1))
+
+
+@blas_limited
+def filtered_innovations(
+    model: LinearModel, z: FloatArray, filter_gain: FloatArray, u: FloatArray, x0: FloatArray
+) -> FloatArray:
+    """Innovations of checked arrays, filtered chunk by chunk into one output array."""
+    kernel = innovation_filter(model, filter_gain)
+    e = np.empty(z.shape)
+    state = kernel.start(x0)
+    step = chunk_length(model, z)
+    for begin in range(0, z.shape[-2], step):
+        stop = begin + step
+        e[..., begin:stop, :], state = kernel.run(
+            z[..., begin:stop, :], u[..., begin:stop, :], state
+        )
+    return e

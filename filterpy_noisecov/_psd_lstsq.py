@@ -118,13 +118,13 @@ class _Barrier:
         for _ in range(50):
             grad = self.A.T @ (self.A @ phi - self.rhs)
             hess = AtA.copy()
-            for (s, sl), M in zip(self.parts, self.matrices(phi), strict=True):
-                T = np.linalg.inv(M) @ (s.basis / self.scale[sl][:, None, None])  # M^-1 E_i
-                grad[sl] -= mu * np.einsum("kaa->k", T)
-                hess[sl, sl] += mu * np.einsum("iab,jba->ij", T, T)
-            try:
+            try:  # near the boundary at tiny mu, M or the Newton system can turn singular:
+                for (s, sl), M in zip(self.parts, self.matrices(phi), strict=True):
+                    T = np.linalg.inv(M) @ (s.basis / self.scale[sl][:, None, None])  # M^-1 E_i
+                    grad[sl] -= mu * np.einsum("kaa->k", T)
+                    hess[sl, sl] += mu * np.einsum("iab,jba->ij", T, T)
                 step = -np.linalg.solve(hess, grad)
-            except np.linalg.LinAlgError:  # near the boundary at tiny mu: phi is as good as it gets
+            except np.linalg.LinAlgError:  # then phi is as good as it gets
                 break
             decrement = float(-grad @ step)
             base = self.objective(phi, mu)

@@ -20,7 +20,7 @@ import scipy.stats
 from ._arguments import closed_loop_matrix
 from ._autocovariance import AutocovarianceMap
 from ._gain import SteadyStateGain, UsableFilter, burn_in_for, usable_filter
-from ._innovations import innovation_chunk
+from ._innovations import filtered_innovations
 from ._linalg import FloatArray
 from ._model import LinearModel
 from ._result import NoiseCovEstimate, freeze_arrays, jsonable
@@ -164,7 +164,7 @@ def diagnose(
     """Whiteness and NIS of a steady-state filter's innovations on the data."""
     u = np.zeros((*z.shape[:-1], model.n_inputs)) if inputs is None else inputs
     start = np.zeros(model.n_states) if x0 is None else x0
-    e = innovation_chunk(model, z, gain.filter_gain, u, start)[0]
+    e = filtered_innovations(model, z, gain.filter_gain, u, start)
     burn = burn_in_for(closed_loop_matrix(model, gain.filter_gain), e.shape[0])
     return whiteness(e, gain.innovation_covariance, burn_in=burn)
 

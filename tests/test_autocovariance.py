@@ -86,8 +86,8 @@ def test_sample_converges_to_theoretical_autocovariance():
 def test_streamed_autocovariance_equals_the_direct_one(monkeypatch, burn_in):
     """Chunked filtering (state carried over, lag products across chunk edges) gives the
     same autocovariances as filtering the whole log at once."""
+    from filterpy_noisecov.testing.internals import SchurFilter, innovations_module
     from filterpy_noisecov.testing.internals import autocovariance_module as ac
-    from filterpy_noisecov.testing.internals import innovation_chunk
 
     model = LinearModel([[0.8, 0.3], [-0.2, 0.6]], [[1.0, 0.0], [0.5, 1.0]], B=[[1.0], [0.0]])
     rng = np.random.default_rng(0)
@@ -95,7 +95,8 @@ def test_streamed_autocovariance_equals_the_direct_one(monkeypatch, burn_in):
     z = simulate(model, np.eye(2) * 0.3, np.eye(2) * 0.5, 5000, inputs=u, n_runs=3, rng=1)
     L = steady_state_gain(model, np.eye(2), np.eye(2)).filter_gain
     x0 = np.array([1.0, 2.0])
-    whole = ac.lagged_products(innovation_chunk(model, z, L, u, x0)[0][..., burn_in:, :], 4)
-    monkeypatch.setattr(ac, "CHUNK_ELEMENTS", 300)  # 256-sample chunks: 20 of them
+    schur = SchurFilter(model, L)  # the other realisation, in one piece
+    whole = ac.lagged_products(schur.run(z, u, schur.start(x0))[0][..., burn_in:, :], 4)
+    monkeypatch.setattr(innovations_module, "CHUNK_ELEMENTS", 300)  # 256-sample chunks: 20
     chunked = ac.streamed_autocovariance(model, z, L, u, x0, 4, burn_in)
     assert np.allclose(chunked, whole, rtol=1e-12, atol=1e-14)

@@ -8,16 +8,22 @@ carry no stability promise.
 from __future__ import annotations
 
 from .. import _autocovariance as autocovariance_module
+from .. import _innovations as innovations_module
 from .._autocovariance import lagged_products, streamed_autocovariance
 from .._files import read_data, read_model
+from .._filters import SchurFilter, TransferFilter, innovation_filter
 from .._identifiability import rank_test
-from .._innovations import innovation_chunk
+from .._innovations import filtered_innovations
 from .._linalg import SchurForm, inverse_and_logdet, project_psd, psd_factor, symmetric_basis
 
 __all__ = [
+    "SchurFilter",
     "SchurForm",
+    "TransferFilter",
     "autocovariance_module",
-    "innovation_chunk",
+    "filtered_innovations",
+    "innovation_filter",
+    "innovations_module",
     "inverse_and_logdet",
     "lagged_products",
     "project_psd",
