@@ -38,8 +38,12 @@ __all__ = [
 SYMMETRY_RTOL = 1e-9
 
 
-def as_float_array(value: ArrayLike, name: str) -> FloatArray:
+def as_float_array(value: ArrayLike, name: str, *, copy: bool = True) -> FloatArray:
     """Copy ``value`` into a float64 array, refusing anything that is not real numbers.
+
+    With ``copy=False`` a float64 ndarray comes back as a read-only view (no copy
+    of a long log; the read-only flag guarantees the caller's data cannot be
+    written through it); anything else is converted into a new array.
 
     Refused with a message naming ``name``: None, text, mappings, ragged
     nesting, booleans, complex numbers (never silently made real), objects such
@@ -70,16 +74,12 @@ def as_float_array(value: ArrayLike, name: str) -> FloatArray:
             f"{name} could not be read as an array ({exc}); pass a numeric array with the same "
             "length in every row."
         ) from exc
+    _refuse_non_real(raw, name)
     kind = raw.dtype.kind
-    if kind == "c":
-        raise DataError(
-            f"{name} holds complex numbers ({raw.dtype}); expected real numbers: take the real "
-            "part yourself if that is what you mean."
-        )
-    if kind == "b":
-        raise DimensionError(f"{name} is a boolean array; expected real numbers.")
-    if kind in "USMm":
-        raise DimensionError(f"{name} holds {raw.dtype} values; expected real numbers.")
+    if not copy and type(raw) is np.ndarray and raw.dtype == np.float64:
+        view = raw.view()
+        view.flags.writeable = False
+        return view
     try:
         array = np.array(raw, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
@@ -93,6 +93,20 @@ def as_float_array(value: ArrayLike, name: str) -> FloatArray:
             "estimate on a gap-free stretch of the log."
         )
     return array
+
+
+def _refuse_non_real(raw: np.ndarray, name: str) -> None:
+    """Complex, boolean, text and date arrays are not measurements."""
+    kind = raw.dtype.kind
+    if kind == "c":
+        raise DataError(
+            f"{name} holds complex numbers ({raw.dtype}); expected real numbers: take the real "
+            "part yourself if that is what you mean."
+        )
+    if kind == "b":
+        raise DimensionError(f"{name} is a boolean array; expected real numbers.")
+    if kind in "USMm":
+        raise DimensionError(f"{name} holds {raw.dtype} values; expected real numbers.")
 
 
 def _holds_none(raw: np.ndarray) -> bool:
@@ -196,8 +210,9 @@ def as_time_series(
 
     A 1-D array is accepted as ``(n_samples, 1)`` only when ``n_channels == 1``.
     Non-finite values are refused because missing samples are not supported.
+    A float64 array is not copied: the result is a read-only view of it.
     """
-    array = as_float_array(value, name)
+    array = as_float_array(value, name, copy=False)
     if array.ndim == 1 and n_channels == 1:
         array = array[:, None]
     if _is_column_log(value, array.shape, n_channels):
@@ -212,7 +227,7 @@ def as_time_series(
         raise DataError(f"{name} holds a batch of 0 runs; pass at least one log.")
     if array.shape[-2] == 0:
         raise DataError(f"{name} holds 0 samples; pass a log.")
-    if not np.all(np.isfinite(array)):
+    if not all(np.isfinite(b).all() for b in _time_blocks(array.reshape(-1, *array.shape[-2:]))):
         flat_time = np.nonzero(~np.all(np.isfinite(array), axis=-1).reshape(-1, array.shape[-2]))
         first = int(flat_time[1].min())
         raise DataError(

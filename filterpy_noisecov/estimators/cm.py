@@ -32,6 +32,7 @@ from .._gain import burn_in_for, transient_left, usable_filter
 from .._linalg import FloatArray
 from .._model import LinearModel, check_model
 from .._result import CMEstimate
+from .._threads import blas_limited
 from .._validation import (
     as_covariance,
     as_float_array,
@@ -240,6 +241,7 @@ def _check_refinement_options(o: CMOptions, refining: bool) -> None:
         )
 
 
+@blas_limited  # small, skinny products throughout: a second BLAS thread only waits
 def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     """The correlation method's entry function (see :func:`estimate_cm`)."""
     check_model(model)
