@@ -110,6 +110,19 @@ def lagged_sums(e: FloatArray, offset: int, n_lags: int) -> FloatArray:
     return out
 
 
+def _boundary_sums(prev: FloatArray, e: FloatArray, n_lags: int) -> FloatArray:
+    """The pairs of :func:`lagged_sums` whose later sample is in ``e`` and earlier in ``prev``
+    (the last samples of the previous chunk), without concatenating the two."""
+    n_prev, n_e = prev.shape[-2], e.shape[-2]
+    out = np.zeros((*e.shape[:-2], n_lags, e.shape[-1], e.shape[-1]))
+    for j in range(1, n_lags):
+        lo, hi = max(0, j - n_prev), min(j, n_e)  # later samples e[lo:hi] pair with prev
+        if hi > lo:
+            earlier = prev[..., n_prev + lo - j : n_prev + hi - j, :]
+            out[..., j, :, :] = np.swapaxes(e[..., lo:hi, :], -1, -2) @ earlier
+    return out
+
+
 @blas_limited
 def streamed_autocovariance(
     model: LinearModel,
@@ -129,8 +142,8 @@ def streamed_autocovariance(
     """
     n_samples = z.shape[-2]
     lead = z.shape[:-2]
-    chunk = chunk_length(model, z)
     kernel = innovation_filter(model, filter_gain)
+    chunk = chunk_length(kernel, z)
     p = model.n_outputs
     sums = np.zeros((*lead, n_lags, p, p))
     prev = np.zeros((*lead, 0, p))
@@ -140,9 +153,13 @@ def streamed_autocovariance(
         e, state = kernel.run(z[..., start:stop, :], u[..., start:stop, :], state)
         if stop <= burn_in:
             continue
-        ext = np.concatenate([prev, e[..., max(burn_in - start, 0) :, :]], axis=-2)
-        sums += lagged_sums(ext, prev.shape[-2], n_lags)
-        prev = ext[..., ext.shape[-2] - (n_lags - 1) :, :] if n_lags > 1 else ext[..., :0, :]
+        kept = e[..., max(burn_in - start, 0) :, :]
+        sums += lagged_sums(kept, 0, n_lags)
+        if prev.shape[-2]:
+            sums += _boundary_sums(prev, kept, n_lags)
+        if n_lags > 1:  # carry the last n_lags - 1 innovations into the next chunk
+            tail = kept[..., max(kept.shape[-2] - (n_lags - 1), 0) :, :]
+            prev = np.concatenate([prev, tail], axis=-2)[..., -(n_lags - 1) :, :]
     kept_total = n_samples - burn_in
     return np.asarray(sums / (kept_total - np.arange(n_lags))[:, None, None])
 

@@ -44,6 +44,9 @@ TRANSFER_RTOL = 1e-12
 class InnovationFilter(Protocol):
     """What the data passes need from an innovation filter."""
 
+    #: Temporaries per sample and run, in float64 units (sizes the chunks of a pass).
+    width: int
+
     def start(self, x0: FloatArray) -> FloatArray:
         """The filter's carried state for the prior state estimate ``x0`` (``(..., n)``)."""
 
@@ -59,6 +62,7 @@ class SchurFilter:
         self.predictor_gain = model.F @ filter_gain
         self.closed_loop = model.F - self.predictor_gain @ model.H
         self.schur = SchurForm(self.closed_loop)
+        self.width = 4 * max(model.n_states, model.n_outputs)  # complex states, drive, output
 
     def start(self, x0: FloatArray) -> FloatArray:
         return x0
@@ -91,6 +95,7 @@ class TransferFilter:
         Kp = model.F @ filter_gain
         Fbar = model.F - Kp @ model.H
         self.n_outputs = p
+        self.width = p + 2  # the output plus two lfilter results
         self.denominator = np.real(np.poly(Fbar)) if n else np.ones(1)
         gains = np.concatenate([Kp, model.B - Kp @ model.D], axis=1)  # (n, p + m)
         direct = np.concatenate([np.eye(p), -model.D], axis=1)  # e = direct w - H x
@@ -147,11 +152,12 @@ def _transfer_matches(
     decay = np.log(1e-18) / np.log(rho) if 0.0 < rho < 1.0 else 0.0
     horizon = int(np.clip(np.ceil(decay), 4 * n + 4, 4096))
     gains = np.concatenate([Kp, model.B - Kp @ model.D], axis=1)
-    markov = np.empty((horizon, *transfer.numerators.shape[:2]))
-    state = gains
-    for k in range(horizon):
-        markov[k] = model.H @ state
-        state = Fbar @ state
+    states = gains[None]  # Fbar^k gains for k < len(states), doubled until the horizon
+    power = Fbar
+    while len(states) < horizon:
+        states = np.concatenate([states, power @ states], axis=0)
+        power = power @ power
+    markov = model.H @ states[:horizon]
     impulse = np.zeros(horizon + 1)
     impulse[0] = 1.0
     direct = np.concatenate([np.eye(model.n_outputs), -model.D], axis=1)

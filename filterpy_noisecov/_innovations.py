@@ -6,7 +6,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._arguments import as_initial_state, as_inputs, check_filter_gain
-from ._filters import innovation_filter
+from ._filters import InnovationFilter, innovation_filter
 from ._linalg import FloatArray
 from ._model import LinearModel
 from ._threads import blas_limited
@@ -67,15 +67,14 @@ def innovations(
 
 
 #: Elements (runs x samples x channels) per chunk of a pass over a log: bounds the
-#: temporaries of the filter whatever the log's length.
-CHUNK_ELEMENTS = 2**20
+#: temporaries of the filter (32 MiB each) whatever the log's length.
+CHUNK_ELEMENTS = 2**22
 
 
-def chunk_length(model: LinearModel, z: FloatArray) -> int:
-    """Samples per chunk for a pass over ``z`` (at least 256)."""
+def chunk_length(kernel: InnovationFilter, z: FloatArray) -> int:
+    """Samples per chunk of a pass of ``kernel`` over ``z`` (at least 256)."""
     runs = int(np.prod(z.shape[:-2])) if z.ndim > 2 else 1
-    width = max(model.n_states, model.n_outputs, 1)
-    return max(256, CHUNK_ELEMENTS // max(runs * width, 1))
+    return max(256, CHUNK_ELEMENTS // max(runs * kernel.width, 1))
 
 
 @blas_limited
@@ -86,7 +85,7 @@ def filtered_innovations(
     kernel = innovation_filter(model, filter_gain)
     e = np.empty(z.shape)
     state = kernel.start(x0)
-    step = chunk_length(model, z)
+    step = chunk_length(kernel, z)
     for begin in range(0, z.shape[-2], step):
         stop = begin + step
         e[..., begin:stop, :], state = kernel.run(

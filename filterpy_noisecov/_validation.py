@@ -79,7 +79,7 @@ def as_float_array(value: ArrayLike, name: str, *, copy: bool = True) -> FloatAr
     if not copy and type(raw) is np.ndarray and raw.dtype == np.float64:
         view = raw.view()
         view.flags.writeable = False
-        return view
+        return np.asarray(view)
     try:
         array = np.array(raw, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
@@ -270,8 +270,9 @@ def check_informative(z: FloatArray, name: str) -> None:
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
     if lead.shape[1] < 2:
         return  # one sample: too short, which the estimators say in their own terms
-    constant = np.ones((lead.shape[0], lead.shape[2]), dtype=bool)  # (runs, channels)
-    for block in _time_blocks(lead):  # block by block: real logs stop after the first
+    constant = lead[:, 1] == lead[:, 0]  # (runs, channels); a working sensor differs at once
+    suspects = _time_blocks(lead) if constant.any() else []  # the rest only if needed
+    for block in suspects:
         constant &= np.all(block == lead[:, :1], axis=1)
         if not constant.any():
             break

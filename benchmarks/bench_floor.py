@@ -1,0 +1,321 @@
+"""Floor: the CM data pass beside minimal references and the hardware floor, idle and busy.
+
+Every row times the package and a minimal reference side by side in this process
+(best of ``repeats``), so the ratio holds whatever the machine's speed:
+
+* **floor**: one ``lfilter`` over the log (one pass over the data): no filter of
+  the same log can be cheaper.
+* **minimal reference**: the innovations as ``p x p`` transfer-function
+  ``lfilter`` calls, the lag products with one BLAS call per lag, then either the
+  package's own solve from those autocovariances (one long log, as the
+  performance issue defines it) or plain least squares on the same design (the
+  small problems: no standard errors, no checks).
+
+"Busy" rows run the same calls while every core spins in another process (the
+situation of a shared machine or a process pool), with the default BLAS threads
+and with one BLAS thread. The pool row runs 100 logs serially and on a
+``multiprocessing`` pool of one worker per core.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+import scipy.signal
+from bench_cm import best_time
+from threadpoolctl import threadpool_limits
+
+from filterpy_noisecov import (
+    LinearModel,
+    NoiseStructure,
+    estimate_cm,
+    estimate_cm_from_autocovariance,
+    innovations,
+    simulate,
+    steady_state_gain,
+    theoretical_autocovariance,
+)
+from filterpy_noisecov.examples import seed_example
+from filterpy_noisecov.exceptions import NoiseCovWarning
+from filterpy_noisecov.testing.strategies import build_stable_matrix
+
+DIAGONAL = NoiseStructure(Q="diagonal", R="diagonal")
+
+
+def _spin() -> None:
+    while True:
+        pass
+
+
+@contextmanager
+def every_core_busy() -> Iterator[None]:
+    """One spinning process per core for the duration of the block."""
+    ctx = multiprocessing.get_context("spawn")
+    spinners = [ctx.Process(target=_spin, daemon=True) for _ in range(os.cpu_count() or 1)]
+    for s in spinners:
+        s.start()
+    time.sleep(0.5)  # let them reach the loop
+    try:
+        yield
+    finally:
+        for s in spinners:
+            s.terminate()
+        for s in spinners:
+            s.join()
+
+
+def long_log_model(n: int = 4, p: int = 2) -> tuple[LinearModel, np.ndarray, np.ndarray]:
+    """The scale benchmark's random stable model with diagonal Q and R."""
+    rng = np.random.default_rng(1)
+    H = rng.standard_normal((p, n))
+    H /= np.linalg.norm(H, axis=1, keepdims=True)
+    model = LinearModel(build_stable_matrix(rng, n, 0.9), H)
+    return model, np.diag(rng.uniform(0.1, 1.0, n)), np.diag(rng.uniform(0.2, 1.0, p))
+
+
+def transfer_functions(model: LinearModel, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``e = b(q^-1) / a(q^-1) z`` of the fixed-gain filter, from scipy's ``ss2tf``."""
+    Kp = model.F @ L
+    Fbar = model.F - Kp @ model.H
+    p = model.n_outputs
+    numerators = []
+    for j in range(p):
+        b, a = scipy.signal.ss2tf(Fbar, Kp[:, j : j + 1], -model.H, np.eye(p)[:, j : j + 1])
+        numerators.append(b)
+    return np.stack(numerators, axis=1), a  # (p, p, n + 1), (n + 1,)
+
+
+def reference_autocovariance(
+    z: np.ndarray, b: np.ndarray, a: np.ndarray, n_lags: int, burn_in: int
+) -> np.ndarray:
+    """Minimal data pass: ``p^2`` lfilter calls, then one product per lag."""
+    p = z.shape[-1]
+    e = np.stack(
+        [
+            sum(scipy.signal.lfilter(b[i, j], a, z[..., j], axis=-1) for j in range(p))
+            for i in range(p)
+        ],
+        axis=-2,
+    )[..., burn_in:]  # (..., p, N_d), time last
+    n_kept = e.shape[-1]
+    C = np.stack(
+        [e[..., :, j:] @ np.swapaxes(e[..., :, : n_kept - j], -1, -2) for j in range(n_lags)],
+        axis=-3,
+    )
+    return C / (n_kept - np.arange(n_lags))[:, None, None]
+
+
+def _relative_difference(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))
+
+
+def long_log(n_samples: int, repeats: int) -> dict[str, Any]:
+    """CM on one long log (n = 4, p = 2): package, minimal reference, floor; idle and busy."""
+    model, Q, R = long_log_model()
+    L = steady_state_gain(model, np.eye(4), np.eye(2)).filter_gain
+    z = simulate(model, Q, R, n_samples, rng=2)
+    b, a = transfer_functions(model, L)
+
+    def package() -> Any:
+        with quiet():
+            return estimate_cm(model, z, filter_gain=L, structure=DIAGONAL)
+
+    est = package()
+    lags, burn = est.n_lags, est.burn_in
+
+    def reference() -> Any:
+        with threadpool_limits(1), quiet():  # the reference at its best: one BLAS thread
+            C = reference_autocovariance(z, b, a, lags, burn)
+            return estimate_cm_from_autocovariance(
+                model, C, filter_gain=L, n_used=n_samples - burn, structure=DIAGONAL
+            )
+
+    def floor() -> Any:
+        return scipy.signal.lfilter([1.0], [1.0, -0.5], z[:, 0])
+
+    def filter_pass() -> Any:
+        return innovations(model, z, filter_gain=L)
+
+    agree = _relative_difference(package().theta, reference().theta)
+    rows: dict[str, Any] = {"n_samples": n_samples, "max_relative_difference": agree}
+    for label, busy in (("idle", False), ("busy", True)):
+        with every_core_busy() if busy else _nothing():
+            t_pkg, _ = best_time(package, repeats)
+            with threadpool_limits(1):
+                t_one, _ = best_time(package, repeats)
+            t_ref, _ = best_time(reference, repeats)
+            t_floor, _ = best_time(floor, repeats)
+            t_pass, _ = best_time(filter_pass, repeats)
+        rows[label] = {
+            "package_seconds": t_pkg,
+            "package_one_blas_thread_seconds": t_one,
+            "reference_seconds": t_ref,
+            "floor_seconds": t_floor,
+            "innovations_seconds": t_pass,
+            "vs_reference": t_pkg / t_ref,
+            "vs_one_thread": t_pkg / t_one,
+            "vs_floor": t_pkg / t_floor,
+        }
+    return rows
+
+
+@contextmanager
+def _nothing() -> Iterator[None]:
+    yield
+
+
+@contextmanager
+def quiet() -> Iterator[None]:
+    """The package's warnings (short logs, boundaries) are not what is timed here."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NoiseCovWarning)
+        yield
+
+
+def _least_squares_reference(
+    model: LinearModel, gain: float, n_lags: int
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Plain least squares on the CM design of a scalar model (columns: Q, R)."""
+    L = np.array([[gain]])
+    design = np.stack(
+        [
+            theoretical_autocovariance(model, q, r, filter_gain=L, n_lags=n_lags)[:, 0, 0]
+            for q, r in ((1.0, 0.0), (0.0, 1.0))
+        ],
+        axis=1,
+    )
+    pinv = np.linalg.pinv(design)
+    return lambda C: C[..., 0, 0] @ pinv.T
+
+
+def small_problems(n_runs: int, repeats: int) -> dict[str, Any]:
+    """The seed experiment's CM rows (batched) and one scalar log of 10^5 samples."""
+    ex = seed_example()
+    z_batch = simulate(ex.model, ex.Q, ex.R, ex.n_samples, x0=ex.x0, P0=ex.P0, n_runs=n_runs, rng=1)
+    z_one = simulate(ex.model, ex.Q, ex.R, 10**5, rng=3)
+    rows: dict[str, Any] = {}
+    for name, z, x0 in (("seed batch", z_batch, ex.x0), ("one log N = 1e5", z_one, None)):
+        for gain in (0.2, 0.0):
+            L = np.array([[gain]])
+
+            def package(z: np.ndarray = z, L: np.ndarray = L, x0: Any = x0) -> Any:
+                with quiet():
+                    return estimate_cm(ex.model, z, filter_gain=L, x0=x0, constraint="none")
+
+            est = package()
+            lags, burn = est.n_lags, est.burn_in
+            b, a = transfer_functions(ex.model, L)
+            solve = _least_squares_reference(ex.model, gain, lags)
+
+            def reference(
+                z: np.ndarray = z,
+                b: Any = b,
+                a: Any = a,
+                solve: Any = solve,
+                cut: Any = (lags, burn),
+            ) -> Any:
+                return solve(reference_autocovariance(z, b, a, *cut))  # from x0 = 0
+
+            t_pkg, _ = best_time(package, repeats)
+            t_ref, _ = best_time(reference, repeats)
+            rows[f"{name}, K = {gain}"] = {
+                "package_seconds": t_pkg,
+                "reference_seconds": t_ref,
+                "vs_reference": t_pkg / t_ref,
+            }
+    return rows
+
+
+def _pool_task(args: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> float:
+    F, H, L, z = args
+    with quiet():
+        est = estimate_cm(LinearModel(F, H), z, filter_gain=L, structure=DIAGONAL)
+    return float(est.theta[0])
+
+
+def process_pool(n_logs: int, n_samples: int) -> dict[str, Any]:
+    """Throughput of a pool of one worker per core against a serial loop over the same logs."""
+    model, Q, R = long_log_model()
+    L = steady_state_gain(model, np.eye(4), np.eye(2)).filter_gain
+    logs = simulate(model, Q, R, n_samples, n_runs=n_logs, rng=5)
+    tasks = [(model.F, model.H, L, np.ascontiguousarray(z)) for z in logs]
+    cores = os.cpu_count() or 1
+    t0 = time.perf_counter()
+    serial = [_pool_task(t) for t in tasks]
+    t_serial = time.perf_counter() - t0
+    with multiprocessing.get_context("spawn").Pool(cores) as pool:
+        pool.map(_pool_task, tasks[:cores])  # start-up and imports, not timed
+        t0 = time.perf_counter()
+        pooled = pool.map(_pool_task, tasks, chunksize=1)
+        t_pool = time.perf_counter() - t0
+    assert np.allclose(serial, pooled, rtol=0, atol=0), "pool results differ from serial ones"
+    speedup = t_serial / t_pool
+    return {
+        "n_logs": n_logs,
+        "n_samples": n_samples,
+        "workers": cores,
+        "serial_seconds": t_serial,
+        "pool_seconds": t_pool,
+        "speedup": speedup,
+        "efficiency": speedup / cores,
+    }
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    repeats = 2 if quick else 5
+    return {
+        "long_log": long_log(10**5 if quick else 10**6, repeats),
+        "small": small_problems(500 if quick else 10**4, repeats),
+        "pool": process_pool(20 if quick else 100, 2000 if quick else 20_000),
+    }
+
+
+def markdown(result: dict[str, Any]) -> str:
+    ll = result["long_log"]
+    lines = [
+        f"### CM, one log (n = 4, p = 2, N = {ll['n_samples']:.0e})",
+        "",
+        f"Package and reference agree to {ll['max_relative_difference']:.1e} (relative).",
+        "",
+        "| machine | package (s) | one BLAS thread (s) | reference (s) | floor: one lfilter (s) "
+        "| innovations() (s) | vs reference | vs one thread | vs floor |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label in ("idle", "busy"):
+        r = ll[label]
+        lines.append(
+            f"| {label} | {r['package_seconds']:.4f} | {r['package_one_blas_thread_seconds']:.4f} "
+            f"| {r['reference_seconds']:.4f} | {r['floor_seconds']:.4f} "
+            f"| {r['innovations_seconds']:.4f} | {r['vs_reference']:.2f}x "
+            f"| {r['vs_one_thread']:.2f}x | {r['vs_floor']:.1f}x |"
+        )
+    lines += ["", "### Small problems (minimal reference: data pass + plain least squares)", ""]
+    lines += ["| case | package (s) | reference (s) | ratio |", "|---|---|---|---|"]
+    for name, r in result["small"].items():
+        lines.append(
+            f"| {name} | {r['package_seconds']:.4f} | {r['reference_seconds']:.4f} "
+            f"| {r['vs_reference']:.2f}x |"
+        )
+    pool = result["pool"]
+    lines += [
+        "",
+        f"### Process pool ({pool['n_logs']} logs of N = {pool['n_samples']}, "
+        f"{pool['workers']} workers)",
+        "",
+        "| serial (s) | pool (s) | speed-up | per worker |",
+        "|---|---|---|---|",
+        f"| {pool['serial_seconds']:.3f} | {pool['pool_seconds']:.3f} | {pool['speedup']:.2f}x "
+        f"| {pool['efficiency']:.2f} |",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(markdown(run()))
