@@ -15,11 +15,13 @@ from .._filters import SchurFilter, TransferFilter, innovation_filter
 from .._identifiability import rank_test
 from .._innovations import filtered_innovations
 from .._linalg import SchurForm, inverse_and_logdet, project_psd, psd_factor, symmetric_basis
+from .._validation import as_time_series
 
 __all__ = [
     "SchurFilter",
     "SchurForm",
     "TransferFilter",
+    "as_time_series",
     "autocovariance_module",
     "filtered_innovations",
     "innovation_filter",
