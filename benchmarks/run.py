@@ -18,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_accuracy
 import bench_cm
+import bench_floor
 import bench_peers
 import bench_scale
 import bench_threeom
@@ -30,6 +31,7 @@ BENCHMARKS = {
     "peers": bench_peers,
     "scale": bench_scale,
     "tuning": bench_tuning,
+    "floor": bench_floor,
 }
 
 

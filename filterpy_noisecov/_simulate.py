@@ -10,6 +10,7 @@ from numpy.typing import ArrayLike
 from ._arguments import as_initial_state, as_inputs
 from ._linalg import FloatArray, SchurForm, psd_factor, right_multiply, spectral_radius
 from ._model import LinearModel
+from ._threads import blas_limited
 from ._validation import as_covariance, check_count
 from .exceptions import DimensionError, ModelError
 
@@ -48,6 +49,7 @@ def simulate(
 ) -> tuple[FloatArray, FloatArray]: ...
 
 
+@blas_limited  # tall, skinny products over the whole log
 def simulate(
     model: LinearModel,
     Q: ArrayLike,
