@@ -23,6 +23,7 @@ from typing import Protocol
 import numpy as np
 import scipy.signal
 
+from ._arguments import closed_loop_matrix
 from ._linalg import FloatArray, SchurForm, right_multiply, spectral_radius
 from ._model import LinearModel
 
@@ -60,7 +61,7 @@ class SchurFilter:
     def __init__(self, model: LinearModel, filter_gain: FloatArray) -> None:
         self.model = model
         self.predictor_gain = model.F @ filter_gain
-        self.closed_loop = model.F - self.predictor_gain @ model.H
+        self.closed_loop = closed_loop_matrix(model, filter_gain)
         self.schur = SchurForm(self.closed_loop)
         self.width = 4 * max(model.n_states, model.n_outputs)  # complex states, drive, output
 
@@ -93,12 +94,14 @@ class TransferFilter:
     def __init__(self, model: LinearModel, filter_gain: FloatArray) -> None:
         n, p = model.n_states, model.n_outputs
         Kp = model.F @ filter_gain
-        Fbar = model.F - Kp @ model.H
+        Fbar = closed_loop_matrix(model, filter_gain)
         self.n_outputs = p
         self.width = p + 2  # the output plus two lfilter results
+        self.closed_loop = Fbar
         self.denominator = np.real(np.poly(Fbar)) if n else np.ones(1)
-        gains = np.concatenate([Kp, model.B - Kp @ model.D], axis=1)  # (n, p + m)
-        direct = np.concatenate([np.eye(p), -model.D], axis=1)  # e = direct w - H x
+        #: x[k+1] = Fbar x[k] + gains w[k] and e[k] = direct w[k] - H x[k], w = (z, u).
+        self.gains = gains = np.concatenate([Kp, model.B - Kp @ model.D], axis=1)
+        self.direct = direct = np.concatenate([np.eye(p), -model.D], axis=1)
         powers = np.empty((n, p, n))  # H Fbar^k, k = 0 .. n-1
         if n:
             powers[0] = model.H
@@ -141,27 +144,22 @@ class TransferFilter:
         return e, carried
 
 
-def _transfer_matches(
-    transfer: TransferFilter, model: LinearModel, filter_gain: FloatArray
-) -> bool:
-    """Whether the transfer functions reproduce the state-space impulse responses."""
-    n = model.n_states
-    Kp = model.F @ filter_gain
-    Fbar = model.F - Kp @ model.H
+def _transfer_matches(transfer: TransferFilter, H: FloatArray) -> bool:
+    """Whether the transfer functions reproduce the state-space impulse responses
+    (until they decay below 1e-18, at most 4096 samples)."""
+    Fbar = transfer.closed_loop
     rho = spectral_radius(Fbar)
     decay = np.log(1e-18) / np.log(rho) if 0.0 < rho < 1.0 else 0.0
-    horizon = int(np.clip(np.ceil(decay), 4 * n + 4, 4096))
-    gains = np.concatenate([Kp, model.B - Kp @ model.D], axis=1)
-    states = gains[None]  # Fbar^k gains for k < len(states), doubled until the horizon
+    horizon = int(np.clip(np.ceil(decay), 4 * len(Fbar) + 4, 4096))
+    states = transfer.gains[None]  # Fbar^k gains for k < len(states), doubled to the horizon
     power = Fbar
     while len(states) < horizon:
         states = np.concatenate([states, power @ states], axis=0)
         power = power @ power
-    markov = model.H @ states[:horizon]
+    markov = H @ states[:horizon]
     impulse = np.zeros(horizon + 1)
     impulse[0] = 1.0
-    direct = np.concatenate([np.eye(model.n_outputs), -model.D], axis=1)
-    expected = np.concatenate([direct[None], -markov], axis=0)  # (horizon + 1, p, p + m)
+    expected = np.concatenate([transfer.direct[None], -markov], axis=0)  # (horizon + 1, p, p + m)
     size = 1.0 + float(np.abs(expected).sum(axis=0).max(initial=0.0))
     for (i, j), _ in np.ndenumerate(transfer.numerators[..., 0]):
         response = scipy.signal.lfilter(transfer.numerators[i, j], transfer.denominator, impulse)
@@ -181,6 +179,6 @@ def innovation_filter(model: LinearModel, filter_gain: FloatArray) -> Innovation
     n, p, m = model.n_states, model.n_outputs, model.n_inputs
     if 0 < n <= MAX_TRANSFER_ORDER and p * (p + m) <= 2 * n + 2:
         transfer = TransferFilter(model, filter_gain)
-        if _transfer_matches(transfer, model, filter_gain):
+        if _transfer_matches(transfer, model.H):
             return transfer
     return SchurFilter(model, filter_gain)
