@@ -18,16 +18,22 @@ from .._result import BoolArray
 __all__ = [
     "PLAUSIBILITY_BAND",
     "VARIANTS",
-    "Checks",
+    "Evaluator",
+    "Facts",
     "NoMoments",
     "Problem",
     "RunOutput",
     "SlideMoments",
     "State",
+    "Step",
     "ThirdMoments",
     "Update",
+    "advance",
+    "diverged",
     "initial_state",
     "measurement_update",
+    "reason",
+    "reasons_of",
     "run_recursion",
     "time_update",
 ]
@@ -56,6 +62,79 @@ class Update(NamedTuple):
     fisher: FloatArray
     loglik: FloatArray
     sign: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluator:
+    """:meth:`MatrixParametrisation.evaluate` with the structure facts (which parameters are
+    log coordinates, where each Cholesky entry sits) worked out once, not at every step."""
+
+    param: MatrixParametrisation
+    diag: BoolArray
+    index: np.ndarray[Any, np.dtype[np.intp]]
+
+    @classmethod
+    def of(cls, param: MatrixParametrisation) -> Evaluator:
+        """The cached evaluator of one parametrisation."""
+        full = param.kind == "log" and param.structure.kind == "full"
+        index = param._lower_index() if full else np.zeros((0, 2), dtype=np.intp)
+        return cls(param, np.asarray(param._is_diag(), dtype=bool), index)
+
+    @property
+    def n_parameters(self) -> int:
+        """Number of free parameters."""
+        return self.param.n_parameters
+
+    def evaluate(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``M(theta)`` and ``dM/dtheta``, the same arithmetic as the parametrisation's."""
+        s, diag, index = self.param.structure, self.diag, self.index
+        basis = s.basis
+        if self.param.kind == "linear":
+            return s.matrix(theta), np.broadcast_to(basis, (*theta.shape[:-1], *basis.shape))
+        if s.kind == "full":
+            size = s.size
+            L = np.zeros((*theta.shape[:-1], size, size))
+            values = np.where(diag, np.exp(0.5 * theta), theta)
+            L[..., index[:, 0], index[:, 1]] = values
+            M = L @ np.swapaxes(L, -1, -2)
+            E = np.zeros((*theta.shape, size, size))
+            k_idx = np.arange(theta.shape[-1])
+            E[..., k_idx, index[:, 0], index[:, 1]] = np.where(diag, 0.5 * values, 1.0)
+            LE = E @ np.swapaxes(L, -1, -2)[..., None, :, :]
+            return M, LE + np.swapaxes(LE, -1, -2)
+        coef = np.where(diag, np.exp(theta), theta)
+        M = s.offset + np.tensordot(coef, basis, axes=(-1, 0))
+        scale = np.where(diag, coef, 1.0)
+        return M, scale[..., None, None] * basis
+
+
+class Facts(NamedTuple):
+    """What one call works out once: the evaluators, the divergence band and ``||H||^2``."""
+
+    Q: Evaluator
+    R: Evaluator
+    band: FloatArray  # (M,) PLAUSIBILITY_BAND x mean square of each run's data
+    linear: bool  # linear parametrisation: Q and R may lose definiteness
+    h2: float | None  # ||H||_2^2 of a constant H (None when H varies)
+
+    @classmethod
+    def of(cls, problem: Problem) -> Facts:
+        """The facts of one problem."""
+        z, model = problem.z, problem.model
+        squares = np.einsum("mnp,mnp->m", z, z) / max(z.shape[1], 1)
+        band = PLAUSIBILITY_BAND * np.maximum(squares, 1e-300)
+        h2 = None if model.H.ndim == 3 else _norm2(model.H)
+        evaluators = Evaluator.of(problem.param_Q), Evaluator.of(problem.param_R)
+        return cls(*evaluators, band, problem.linear, h2)
+
+    def at(self, rows: np.ndarray[Any, np.dtype[Any]]) -> Facts:
+        """The same facts for some of the runs."""
+        return self._replace(band=self.band[rows])
+
+
+def _norm2(H: FloatArray) -> float:
+    """``||H||_2^2`` (zero for an empty ``H``)."""
+    return float(np.linalg.norm(H, 2) ** 2) if H.size else 0.0
 
 
 class ThirdMoments:
@@ -187,16 +266,15 @@ def time_update(
     F: FloatArray,
     G: FloatArray,
     B: FloatArray,
-    param_Q: MatrixParametrisation,
-    param_R: MatrixParametrisation,
+    facts: Facts,
     Q_theta: FloatArray,
     variant: ThirdMoments,
 ) -> tuple[State, FloatArray]:
     """Predict one step ahead with ``Q(theta[k|k])``; returns the state and ``Q``."""
-    kq = param_Q.n_parameters
-    Q, dQ = param_Q.evaluate(s.theta[:, :kq])
+    kq = facts.Q.n_parameters
+    Q, dQ = facts.Q.evaluate(s.theta[:, :kq])
     Px = F @ s.Px @ F.T + G @ Q @ G.T
-    R, dR = param_R.evaluate(s.theta[:, kq:])
+    R, dR = facts.R.evaluate(s.theta[:, kq:])
     new = State(
         x=s.x @ F.T + u @ B.T,
         Px=0.5 * (Px + np.swapaxes(Px, 1, 2)),
@@ -229,17 +307,43 @@ def _indefinite(matrices: FloatArray) -> BoolArray:
     return np.asarray(min_eigenvalues(matrices) < -1e-9 * np.maximum(scale, 1e-300))
 
 
-class Checks(NamedTuple):
-    """What the divergence test needs besides the state."""
+def diverged(
+    s: State, sign_S: FloatArray, Q: FloatArray, H: FloatArray, G: FloatArray, facts: Facts
+) -> BoolArray:
+    """Runs whose step went wrong (see the module docstring).
 
-    band: FloatArray  # (M,) PLAUSIBILITY_BAND x mean square of each run's data
-    linear: bool  # linear parametrisation: Q and R may lose definiteness
+    One vectorised test first: when every value is finite and every innovation covariance
+    positive (the usual step), the remaining tests run on the stacks as they are.
+    """
+    total = s.theta.sum(axis=1) + s.Pt.sum(axis=(1, 2)) + s.Px.sum(axis=(1, 2))
+    total += Q.sum(axis=(1, 2)) + s.R.sum(axis=(1, 2))
+    if not (np.isfinite(total).all() and (sign_S > 0).all()):
+        return _diverged(s, sign_S, Q, H, G, facts)
+    bad = _indefinite_screened(s.Pt)
+    if facts.linear:
+        bad |= _indefinite(Q) | _indefinite(s.R)
+    return np.asarray(bad | _runaway(Q, s.R, H, G, facts))
+
+
+def _indefinite_screened(matrices: FloatArray) -> BoolArray:
+    """:func:`_indefinite` of finite stacks; above 2 x 2 a Cholesky factorisation of each
+    matrix shifted by half the tolerance clears the whole stack at once when it succeeds."""
+    size = matrices.shape[-1]
+    if size > 2:
+        scale = np.abs(np.einsum("mii->mi", matrices)).max(axis=1, initial=0.0)
+        shift = 0.5e-9 * np.maximum(scale, 1e-300)[:, None, None] * np.eye(size)
+        try:
+            np.linalg.cholesky(matrices + shift)
+        except np.linalg.LinAlgError:
+            return _indefinite(matrices)
+        return np.zeros(len(matrices), dtype=bool)
+    return _indefinite(matrices)
 
 
 def _diverged(
-    s: State, sign_S: FloatArray, Q: FloatArray, H: FloatArray, G: FloatArray, checks: Checks
+    s: State, sign_S: FloatArray, Q: FloatArray, H: FloatArray, G: FloatArray, facts: Facts
 ) -> BoolArray:
-    """Runs whose step went wrong (see the module docstring); cheap when none did."""
+    """The full test, with non-finite runs masked before the eigenvalue tests."""
     finite = np.asarray(np.isfinite(s.theta).all(axis=1) & np.isfinite(s.Pt).all(axis=(1, 2)))
     finite &= np.isfinite(s.Px).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2))
     finite &= np.isfinite(s.R).all(axis=(1, 2))
@@ -249,25 +353,24 @@ def _diverged(
         return np.asarray(np.where(finite[:, None, None], stack, 0.0))
 
     bad |= _indefinite(clean(s.Pt))
-    if checks.linear:
+    if facts.linear:
         bad |= _indefinite(clean(Q)) | _indefinite(clean(s.R))
-    bad |= _runaway(clean(Q), clean(s.R), H, G, checks.band)
+    bad |= _runaway(clean(Q), clean(s.R), H, G, facts)
     return np.asarray(bad)
 
 
-def _runaway(
-    Q: FloatArray, R: FloatArray, H: FloatArray, G: FloatArray, band: FloatArray
-) -> BoolArray:
+def _runaway(Q: FloatArray, R: FloatArray, H: FloatArray, G: FloatArray, facts: Facts) -> BoolArray:
     """Noise far larger than the data it would have produced (see PLAUSIBILITY_BAND)."""
-    h2 = float(np.linalg.norm(H, 2) ** 2) if H.size else 0.0
+    h2 = _norm2(H) if facts.h2 is None else facts.h2
     process = h2 * np.einsum("mii->m", G @ Q @ G.T)
+    band = facts.band
     return np.asarray((np.einsum("mii->m", R) > band) | (process > band))
 
 
-def _reason(
+def reason(
     s: State, sign_S: float, Q: FloatArray, H: FloatArray, G: FloatArray, band: float
 ) -> str:
-    """Why one run (unbatched arrays) was flagged by :func:`_diverged`."""
+    """Why one run (unbatched arrays) was flagged by :func:`diverged`."""
     pieces = (s.theta, s.Pt, s.Px, Q, s.R)
     if not all(np.all(np.isfinite(a)) for a in pieces):
         return "NaN or infinite values"
@@ -277,7 +380,7 @@ def _reason(
         if _indefinite(matrix[None])[0]:
             smallest = float(min_eigenvalues(matrix[None])[0])
             return f"{name} lost positive semidefiniteness (smallest eigenvalue {smallest:.3g})"
-    h2 = float(np.linalg.norm(H, 2) ** 2) if H.size else 0.0
+    h2 = _norm2(H)
     for name, size in (
         ("tr R(theta)", np.trace(s.R)),
         ("||H||^2 tr(G Q G^T)", h2 * np.trace(G @ Q @ G.T)),
@@ -350,6 +453,48 @@ def initial_state(
     )
 
 
+class Step(NamedTuple):
+    """One step of the recursion for all runs: before and after the time update."""
+
+    updated: State  # after the measurement update (what the trajectory records)
+    inc: Update
+    predicted: State
+    Q: FloatArray
+    bad: BoolArray  # the divergence test of ``predicted`` (all runs, alive or not)
+    H: FloatArray
+    G: FloatArray
+
+
+def advance(problem: Problem, facts: Facts, state: State, step: int, freeze: bool) -> Step:
+    """Measurement update, theta update, time update and divergence test of one step."""
+    F, H, G, B, D = problem.model.at(step)
+    u = problem.u[:, step]
+    with np.errstate(all="ignore"):  # overflow becomes a divergence flag, not a warning
+        kq = facts.Q.n_parameters
+        updated, inc = measurement_update(state, problem.z[:, step], u, H, D, kq, problem.variant)
+        if not freeze:
+            Pt = updated.Pt - inc.fisher
+            Pt = 0.5 * (Pt + np.swapaxes(Pt, 1, 2))
+            Pxt = updated.Pxt
+            if problem.linear:
+                Pt, Pxt = _safeguard(updated.Px, Pxt, Pt)
+            updated = updated._replace(theta=updated.theta + inc.dtheta, Pt=Pt, Pxt=Pxt)
+        predicted, Q = time_update(updated, u, F, G, B, facts, problem.Q_theta, problem.variant)
+        bad = diverged(predicted, inc.sign, Q, H, G, facts)
+    return Step(updated, inc, predicted, Q, bad, H, G)
+
+
+def reasons_of(done: Step, rows: np.ndarray[Any, np.dtype[Any]], facts: Facts) -> list[str]:
+    """The divergence reason of each of ``rows``."""
+    out = []
+    for r in rows:
+        one = State(*(a[r] for a in done.predicted))
+        out.append(
+            reason(one, float(done.inc.sign[r]), done.Q[r], done.H, done.G, float(facts.band[r]))
+        )
+    return out
+
+
 def run_recursion(
     problem: Problem,
     state: State,
@@ -360,63 +505,41 @@ def run_recursion(
     """The batched recursion over all samples (inputs validated).
 
     With ``freeze`` theta and P_theta stay at their start and ``score`` sums
-    the increments (``P_theta0`` times the log-likelihood gradient).
+    the increments (``P_theta0`` times the log-likelihood gradient). The masks
+    for diverged runs are applied only once some run has diverged.
     """
-    model, z, u = problem.model, problem.z, problem.u
-    runs, n_samples, _ = z.shape
+    runs, n_samples, p = problem.z.shape
     k = state.theta.shape[1]
-    kq = problem.param_Q.n_parameters
-    band = PLAUSIBILITY_BAND * np.maximum(np.einsum("mnp,mnp->m", z, z) / max(n_samples, 1), 1e-300)
-    checks = Checks(band, problem.linear)
+    facts = Facts.of(problem)
     score, loglik = np.zeros((runs, k)), np.zeros(runs)
     diverged_at = np.full(runs, -1, dtype=np.int64)
     reasons = [""] * runs
     traj_theta = np.empty((runs, n_samples, k)) if keep_trajectory else None
     traj_P = np.empty((runs, n_samples, k, k)) if keep_trajectory else None
-    S_last = np.full((runs, z.shape[2], z.shape[2]), np.nan)
+    S_last = np.full((runs, p, p), np.nan)
     for step in range(n_samples):
-        F, H, G, B, D = model.at(step)
-        with np.errstate(all="ignore"):  # overflow becomes a divergence flag, not a warning
-            updated, inc = measurement_update(
-                state, z[:, step], u[:, step], H, D, kq, problem.variant
-            )
-            if freeze:
-                score += inc.dtheta
-            else:
-                Pt = updated.Pt - inc.fisher
-                Pt = 0.5 * (Pt + np.swapaxes(Pt, 1, 2))
-                Pxt = updated.Pxt
-                if problem.linear:
-                    Pt, Pxt = _safeguard(updated.Px, Pxt, Pt)
-                updated = updated._replace(theta=updated.theta + inc.dtheta, Pt=Pt, Pxt=Pxt)
-            alive = diverged_at < 0
-            loglik += np.where(alive, inc.loglik, 0.0)
-            if keep_trajectory:
-                traj_theta[:, step] = np.where(alive[:, None], updated.theta, np.nan)  # type: ignore[index]
-                traj_P[:, step] = np.where(alive[:, None, None], updated.Pt, np.nan)  # type: ignore[index]
-            predicted, Q = time_update(
-                updated,
-                u[:, step],
-                F,
-                G,
-                B,
-                problem.param_Q,
-                problem.param_R,
-                problem.Q_theta,
-                problem.variant,
-            )
-            bad = _diverged(predicted, inc.sign, Q, H, G, checks) & alive
+        done = advance(problem, facts, state, step, freeze)
+        if freeze:
+            score += done.inc.dtheta
+        alive = diverged_at < 0
+        some_dead = not alive.all()
+        loglik += np.where(alive, done.inc.loglik, 0.0) if some_dead else done.inc.loglik
+        if traj_theta is not None and traj_P is not None:
+            theta, Pt = done.updated.theta, done.updated.Pt
+            traj_theta[:, step] = np.where(alive[:, None], theta, np.nan) if some_dead else theta
+            traj_P[:, step] = np.where(alive[:, None, None], Pt, np.nan) if some_dead else Pt
+        bad = done.bad & alive
+        predicted = done.predicted
         if np.any(bad):
-            for r in np.nonzero(bad)[0]:
-                diverged_at[r] = step
-                one = State(*(a[r] for a in predicted))
-                reasons[r] = _reason(one, float(inc.sign[r]), Q[r], H, G, float(band[r]))
+            rows = np.nonzero(bad)[0]
+            diverged_at[rows] = step
+            for r, text in zip(rows, reasons_of(done, rows, facts), strict=True):
+                reasons[r] = text
             predicted = _freeze_diverged(diverged_at >= 0, predicted, state)
         if step == n_samples - 1:  # the innovation covariance of the last measurement
             with np.errstate(all="ignore"):  # a diverged run's NaN stays NaN, silently
-                S_last = np.where(
-                    (diverged_at < 0)[:, None, None], H @ state.Px @ H.T + state.R, S_last
-                )
+                S = done.H @ state.Px @ done.H.T + state.R
+                S_last = np.where((diverged_at < 0)[:, None, None], S, S_last)
         state = predicted
     return RunOutput(
         state.theta, state.Pt, score, loglik, diverged_at, reasons, traj_theta, traj_P, S_last
