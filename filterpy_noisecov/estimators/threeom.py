@@ -93,9 +93,11 @@ from ._threeom_kernels import (
     initial_state,
     run_recursion,
 )
+from ._threeom_scalar import run_scalar
 
 __all__ = [
     "EKF",
+    "FAST_PATHS",
     "PLAUSIBILITY_BAND",
     "THREEOM",
     "VARIANT_NAMES",
@@ -111,6 +113,9 @@ Variant = Literal["3-om", "slide", "ekf"]
 #: Human-readable names of the variants.
 #: A parameter whose variance stays above this fraction of its prior learnt nothing.
 NOTHING_LEARNT = 0.99
+
+#: Let scalar models take the specialised recursion (the tests switch it off to compare).
+FAST_PATHS = True
 
 VARIANT_NAMES = {
     "3-om": "3-OM (third moments, quadratic term)",
@@ -252,7 +257,10 @@ def run_threeom(model: LinearModel, data: Data, options: RecursiveOptions) -> Th
         raise ModelError(f"method={method!r} needs initial guesses Q0 and R0.")
     batch = _measurement_batch(model, data.measurements)
     problem, state, priors = _set_up(model, data, options, batch, variant)
-    out = run_recursion(problem, state, keep_trajectory=bool(options.return_trajectory))
+    keep = bool(options.return_trajectory)
+    out = run_scalar(problem, state, keep_trajectory=keep) if FAST_PATHS else None
+    if out is None:
+        out = run_recursion(problem, state, keep_trajectory=keep)
     diverged = out.diverged_at >= 0
     if batch.single and diverged[0]:
         raise DivergenceError(
