@@ -19,7 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
 
 from filterpy_noisecov import DivergenceWarning, ShortLogWarning, estimate_threeom, simulate
 from filterpy_noisecov.examples import seed_example

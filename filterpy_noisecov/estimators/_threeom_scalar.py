@@ -1,10 +1,10 @@
 """The 3-OM recursion of a scalar model (``n = p = g = 1``, one parameter each in Q and R).
 
 The general kernels (:mod:`._threeom_kernels`) multiply stacks of 1 x 1 and 2 x 2
-matrices, where numpy's per-call overhead is all the cost. Here the same arithmetic, in
-the same order, runs on plain numbers: on ``(M,)`` arrays for a batch (one numpy call per
-scalar operation for all runs) and on Python floats for a few runs (no numpy call at
-all). The results agree with the general path to rounding.
+matrices, where numpy's per-call overhead is all the cost. Here the same arithmetic (equal
+products formed once) runs on plain numbers: on ``(M,)`` arrays for a batch (one numpy
+call per scalar operation for all runs) and on Python floats for a few runs (no numpy
+call at all). The results agree with the general path to rounding (about 1e-15).
 
 Divergence keeps the general path's semantics exactly: a cheap conservative test per
 step; the runs it does not clear are stepped again by the general kernels, which decide
@@ -364,31 +364,39 @@ def _run_one(problem: Problem, state: State, facts: Facts, log: Log) -> tuple[Nu
     return tuple(np.array([v], dtype=np.float64) for v in s), [S_end if alive else math.nan]
 
 
+def _lockstep(
+    problem: Problem, facts: Facts, c: Constants, states: list[Numbers], data: Any, at: Any
+) -> tuple[list[Any], list[tuple[int, str]]]:
+    """Step every run once (``at`` = step, alive flags, log): each run's numbers and
+    trajectory entries, and the runs that just diverged with why."""
+    step, alive, log = at
+    z, bu, du, band = data
+    fresh, steps = [], []
+    for r, s in enumerate(states):
+        one = (z[r][step], bu[r][step], du[r][step], band[r])
+        new, loglik, upd, why = _float_step(problem, facts, c, s, one, (r, step, alive[r]))
+        if alive[r]:
+            log.loglik[r] += loglik
+        if why is not None:
+            fresh.append((r, why))
+        steps.append((new, upd))
+    if log.trajectory is not None:
+        upd_all = np.array([u for _, u in steps], dtype=np.float64).T
+        log.trajectory.append((tuple(upd_all), None if all(alive) else np.array(alive)))
+    return steps, fresh
+
+
 def _run_floats(problem: Problem, state: State, facts: Facts, log: Log) -> tuple[Numbers, Any]:
     """A few runs over Python floats, in lockstep (a step in which some run diverges rolls
     back every diverged run, as the kernels do)."""
     c = _constants(problem, facts)
     runs, n_samples, _ = problem.z.shape
     states = [tuple(float(a[r]) for a in _numbers(state)) for r in range(runs)]
-    z = problem.z[:, :, 0].tolist()
     bu, du = (a.T.tolist() for a in _inputs(problem))
-    band = facts.band.tolist()
+    data = (problem.z[:, :, 0].tolist(), bu, du, facts.band.tolist())
     alive, last = [True] * runs, states
     for step in range(n_samples):
-        fresh, steps = [], []
-        for r in range(runs):
-            data = (z[r][step], bu[r][step], du[r][step], band[r])
-            new, loglik, upd, why = _float_step(
-                problem, facts, c, states[r], data, (r, step, alive[r])
-            )
-            if alive[r]:
-                log.loglik[r] += loglik
-            if why is not None:
-                fresh.append((r, why))
-            steps.append((new, upd))
-        if log.trajectory is not None:
-            upd_all = np.array([u for _, u in steps], dtype=np.float64).T
-            log.trajectory.append((tuple(upd_all), None if all(alive) else np.array(alive)))
+        steps, fresh = _lockstep(problem, facts, c, states, data, (step, alive, log))
         for r, why in fresh:
             log.diverged_at[r], log.reasons[r], alive[r] = step, why, False
         last = states
