@@ -110,8 +110,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         batched = best_of(k, lambda: _estimate(model, z, ex.x0))
         floor = best_of(k, lambda: kalman_numpy(zb, F, H, Q0, R0, x0))
         plain = best_of(k, lambda: threeom_numpy(zb, F, H, x0))
-        single = best_of(k + 2, lambda: _estimate(model, z1, ex.x0)) / n_single
-        floats = best_of(k + 2, lambda: kalman_floats(zl, F, H, Q0, R0, x0)) / n_single
+        single = best_of(k + 4, lambda: _estimate(model, z1, ex.x0)) / n_single
+        floats = best_of(k + 4, lambda: kalman_floats(zl, F, H, Q0, R0, x0)) / n_single
     name = f"3-OM batched, {runs} x {ex.n_samples}"
     rows.append(_row(name, batched, "numpy Kalman filter, same runs", floor))
     rows.append(_row(name, batched, "plain numpy 3-OM, same runs", plain))

@@ -65,7 +65,7 @@ class Constants(NamedTuple):
     F: float
     H: float
     G: float
-    h2: float
+    hGG: float  # ||H||^2 G^2 with a margin below 1 (the runaway test stays conservative)
     chol_Q: bool  # log-Cholesky Q (else offset + exp(theta) basis)
     chol_R: bool
     offset_Q: float
@@ -99,7 +99,7 @@ def _constants(problem: Problem, facts: Facts) -> Constants:
         F=float(model.F[0, 0]),
         H=float(model.H[0, 0]),
         G=float(model.G[0, 0]),
-        h2=float(facts.h2 or 0.0),
+        hGG=float(facts.h2 or 0.0) * float(model.G[0, 0]) ** 2 * (1.0 + 1e-12),
         chol_Q=sQ.kind == "full",
         chol_R=sR.kind == "full",
         offset_Q=float(sQ.offset[0, 0]),
@@ -121,7 +121,7 @@ def _lean(
     trajectory entries and a conservative "surely fine" test. On floats, an overflow or a
     zero raises ArithmeticError or ValueError where the kernels would produce inf or NaN."""
     x, Px, X0, X1, P00, P01, P11, M0, M1, t0, t1, R, dR = s
-    F, h, G, h2, chol_Q, chol_R, oQ, bQ, oR, bR, Qt, third, quad, inputs = c
+    F, h, G, hGG, chol_Q, chol_R, oQ, bQ, oR, bR, Qt, third, quad, inputs = c
     exp, log, isfinite = ops
     e = z - x * h - du if inputs else z - x * h
     S = h * Px * h + R
@@ -147,10 +147,13 @@ def _lean(
     x, Px = x + K * e, A * Px * A + K * R * K
     P00, P01, P11, t0, t1 = P00 - f00, P01 - f01, P11 - f11, t0 + d0, t1 + d1
     upd = (t0, t1, P00, P01, P11)
-    L = exp(0.5 * t0) if chol_Q else exp(t0) * bQ  # LE + LE = L L for log-Cholesky
-    Q, dQ = (L * L, L * L) if chol_Q else (oQ + L, L)
-    L = exp(0.5 * t1) if chol_R else exp(t1) * bR
-    R, dR = (L * L, L * L) if chol_R else (oR + L, L)
+    # log-Cholesky of 1 x 1: L L = exp(theta) = LE + LE; else offset + exp(theta) basis
+    Q = dQ = exp(t0) if chol_Q else exp(t0) * bQ
+    R = dR = exp(t1) if chol_R else exp(t1) * bR
+    if not chol_Q:
+        Q = oQ + dQ
+    if not chol_R:
+        R = oR + dR
     if third:
         GdQG = G * dQ * G
         M0, M1 = F * M0 * F + P00 * GdQG, F * M1 * F + P01 * GdQG
@@ -158,9 +161,10 @@ def _lean(
         P00, P01, P11 = P00 + Qt[0], P01 + Qt[1], P11 + Qt[2]
     Pp, x = F * Px * F + G * Q * G, x * F + bu if inputs else x * F
     new = (x, Pp, F * X0, F * X1, P00, P01, P11, M0, M1, t0, t1, R, dR)
-    # finite, S invertible, P_theta positive definite, no runaway (NaN fails every test)
-    fine = isfinite(t0 + t1 + P00 + P01 + P11 + Pp + S) & (S >= TINY) & (P00 > 0.0)
-    fine = fine & (P00 * P11 > P01 * P01) & (R <= band) & (h2 * (G * Q * G) <= band)
+    # finite, S invertible, P_theta positive definite, no runaway: NaN fails every test,
+    # an infinite P01, Q or R one of the comparisons
+    fine = isfinite(t0 + t1 + P00 + P11 + Pp + S) & (S >= TINY) & (P00 > 0.0)
+    fine = fine & (P00 * P11 > P01 * P01) & (R <= band) & (hGG * Q <= band)
     return new, S, loglik, upd, fine
 
 
@@ -268,15 +272,15 @@ def _run_arrays(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
         with np.errstate(all="ignore"):
             data = (zt[step], bu[step], du[step], facts.band)
             new, _, loglik, upd, ok = _lean(s, *data, c, ARRAYS)
-        doubtful = ~ok & alive if some_dead else ~ok
-        if doubtful.any():
-            rows = np.nonzero(doubtful)[0]
+        verdict = None
+        if not (ok | ~alive if some_dead else ok).all():  # one reduction on the usual step
+            rows = np.nonzero(~ok & alive)[0]
             verdict = _exact(problem, facts, rows, _state(tuple(a[rows] for a in s)), step)
             new, loglik, upd = _take_exact((new, (loglik,), upd), rows, verdict)
         log.loglik[:] += np.where(alive, loglik, 0.0) if some_dead else loglik
         if log.trajectory is not None:
             log.trajectory.append((upd, alive.copy() if some_dead else None))
-        if doubtful.any() and verdict.bad.any():
+        if verdict is not None and verdict.bad.any():
             bad_rows = rows[verdict.bad]
             log.diverged_at[bad_rows] = step
             for r, text in zip(bad_rows, verdict.reasons, strict=True):
