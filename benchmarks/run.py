@@ -23,6 +23,7 @@ import bench_peers
 import bench_scale
 import bench_threeom
 import bench_tuning
+import floor_threeom
 
 BENCHMARKS = {
     "cm_core": bench_cm,
@@ -32,6 +33,7 @@ BENCHMARKS = {
     "scale": bench_scale,
     "tuning": bench_tuning,
     "floor": bench_floor,
+    "floor_threeom": floor_threeom,
 }
 
 

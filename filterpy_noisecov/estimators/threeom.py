@@ -63,6 +63,7 @@ from .._model import (
 from .._parametrisation import MatrixParametrisation, Parametrisation
 from .._psd_lstsq import onto_cone
 from .._result import BoolArray, ThreeOMEstimate, Trajectory
+from .._threads import blas_limited
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import (
     as_covariance,
@@ -244,6 +245,7 @@ class ThreeOMOptions(RecursiveOptions):
     variant: Variant = "3-om"
 
 
+@blas_limited  # a recursion of small products: a second BLAS thread only waits
 def run_threeom(model: LinearModel, data: Data, options: RecursiveOptions) -> ThreeOMEstimate:
     """The recursive estimators' entry function (see :func:`estimate_threeom`)."""
     variant = getattr(options, "variant", "ekf")
