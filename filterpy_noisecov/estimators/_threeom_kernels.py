@@ -290,13 +290,35 @@ def time_update(
 
 def _safeguard(Px: FloatArray, Pxt: FloatArray, Pt: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Linear coordinates: clip ``P_theta`` to PSD and keep the joint covariance PSD by
-    scaling ``P_xtheta`` when ``sigma_max(P_x^-1/2 P_xtheta P_theta^-1/2) > 0.99``."""
-    Pt = project_psd(Pt)
+    scaling ``P_xtheta`` when ``sigma_max(P_x^-1/2 P_xtheta P_theta^-1/2) > 0.99``.
+
+    A run with a non-finite ``P_x``, ``P_xtheta`` or ``P_theta`` keeps its values
+    (the divergence test flags it) instead of stopping LAPACK for the whole batch.
+    """
+    total = Px.sum(axis=(1, 2)) + Pxt.sum(axis=(1, 2)) + Pt.sum(axis=(1, 2))
+    finite = np.isfinite(total)
+    if finite.all():  # the usual step
+        return _scaled(Px, Pxt, project_psd(Pt))
+    keep = finite[:, None, None]
+    Px_c, Pxt_c, Pt_c = (np.where(keep, a, 0.0) for a in (Px, Pxt, Pt))
+    Pt_c, Pxt_c = _scaled(Px_c, Pxt_c, project_psd(Pt_c))
+    return np.where(keep, Pt_c, Pt), np.where(keep, Pxt_c, Pxt)
+
+
+def _scaled(Px: FloatArray, Pxt: FloatArray, Pt: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``P_theta`` (PSD) and ``P_xtheta`` scaled as :func:`_safeguard` says (finite inputs;
+    a run whose whitened cross covariance overflows gets ``P_xtheta = 0``, its limit)."""
     wx, vx = np.linalg.eigh(Px)
     wt, vt = np.linalg.eigh(Pt)
     inv_x = (vx / np.sqrt(np.maximum(wx, 1e-300))[:, None, :]) @ np.swapaxes(vx, 1, 2)
     inv_t = (vt / np.sqrt(np.maximum(wt, 1e-300))[:, None, :]) @ np.swapaxes(vt, 1, 2)
-    rho = np.linalg.norm(inv_x @ Pxt @ inv_t, ord=2, axis=(1, 2))
+    whitened = inv_x @ Pxt @ inv_t
+    finite = np.isfinite(whitened.sum(axis=(1, 2)))
+    if finite.all():  # the usual step
+        rho = np.linalg.norm(whitened, ord=2, axis=(1, 2))
+    else:
+        whitened = np.where(finite[:, None, None], whitened, 0.0)
+        rho = np.where(finite, np.linalg.norm(whitened, ord=2, axis=(1, 2)), np.inf)
     factor = np.where(rho > 0.99, 0.99 / np.maximum(rho, 1e-300), 1.0)
     return Pt, Pxt * factor[:, None, None]
 
@@ -394,7 +416,11 @@ def reason(
 
 
 def _freeze_diverged(bad: BoolArray, new: State, old: State) -> State:
-    """Keep the previous values of the runs that just diverged (others move on)."""
+    """Keep the previous values of the diverged runs (others move on).
+
+    Applied at every step once some run has diverged, so a diverged run keeps the
+    values it had before the step that diverged for the rest of the log.
+    """
 
     def pick(a: FloatArray, b: FloatArray) -> FloatArray:
         return np.where(bad.reshape(-1, *([1] * (a.ndim - 1))), b, a)
@@ -506,7 +532,8 @@ def run_recursion(
 
     With ``freeze`` theta and P_theta stay at their start and ``score`` sums
     the increments (``P_theta0`` times the log-likelihood gradient). The masks
-    for diverged runs are applied only once some run has diverged.
+    for diverged runs are applied only once some run has diverged; from then on
+    every diverged run keeps the state it had before the step that diverged.
     """
     runs, n_samples, p = problem.z.shape
     k = state.theta.shape[1]
@@ -529,12 +556,13 @@ def run_recursion(
             traj_theta[:, step] = np.where(alive[:, None], theta, np.nan) if some_dead else theta
             traj_P[:, step] = np.where(alive[:, None, None], Pt, np.nan) if some_dead else Pt
         bad = done.bad & alive
-        predicted = done.predicted
-        if np.any(bad):
+        predicted, fresh = done.predicted, bool(np.any(bad))
+        if fresh:
             rows = np.nonzero(bad)[0]
             diverged_at[rows] = step
             for r, text in zip(rows, reasons_of(done, rows, facts), strict=True):
                 reasons[r] = text
+        if some_dead or fresh:  # a diverged run stays at its last good state
             predicted = _freeze_diverged(diverged_at >= 0, predicted, state)
         if step == n_samples - 1:  # the innovation covariance of the last measurement
             with np.errstate(all="ignore"):  # a diverged run's NaN stays NaN, silently

@@ -8,7 +8,8 @@ call at all). The results agree with the general path to rounding (about 1e-15).
 
 Divergence keeps the general path's semantics exactly: a cheap conservative test per
 step; the runs it does not clear are stepped again by the general kernels, which decide
-and say why. A run the kernels flag is rolled back with every diverged run, as there.
+and say why. A run the kernels flag keeps its numbers from before that step for the rest
+of the log, as there.
 """
 
 from __future__ import annotations
@@ -286,7 +287,7 @@ def _run_arrays(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
             for r, text in zip(bad_rows, verdict.reasons, strict=True):
                 log.reasons[r] = text
             alive[bad_rows], some_dead = False, True
-            # a step in which a run diverged rolls back every diverged run (as the kernels do)
+        if some_dead:  # a diverged run stays at its last good numbers (as in the kernels)
             new = tuple(np.where(alive, a, b) for a, b in zip(new, s, strict=True))
         if step == n_samples - 1:
             S_last = np.where(alive, c.H * s[1] * c.H + s[11], np.nan)
@@ -297,22 +298,22 @@ def _run_arrays(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
 def _float_step(
     problem: Problem, facts: Facts, c: Constants, s: Numbers, data: tuple[float, ...], at: Any
 ) -> tuple[Numbers, float, tuple[float, ...], str | None]:
-    """One step of one run (``at`` = run, step, alive) on floats: the predicted numbers,
-    the log-likelihood term, the trajectory entries and, if it just diverged, why."""
-    r, step, alive = at
+    """One step of one live run (``at`` = run, step) on floats: the predicted numbers, the
+    log-likelihood term, the trajectory entries and, if it just diverged, why."""
+    r, step = at
     try:
         z, bu, du, band = data
         new, _, loglik, upd, ok = _lean(s, z, bu, du, band, c, FLOATS)
     except (ArithmeticError, ValueError):  # overflow or a zero: the kernels give inf/NaN
         new, ok = None, False
-    if new is not None and (ok or not alive):
+    if new is not None and ok:
         return new, loglik, upd, None
     verdict = _exact(problem, facts, np.array([r]), _state(s), step)
     done = verdict.done
     new = tuple(float(a[0]) for a in _numbers(done.predicted))
     theta, Pt = done.updated.theta[0], done.updated.Pt[0]
     upd = (theta[0], theta[1], Pt[0, 0], Pt[0, 1], Pt[1, 1])
-    why = verdict.reasons[0] if alive and verdict.bad[0] else None
+    why = verdict.reasons[0] if verdict.bad[0] else None
     return new, float(done.inc.loglik[0]), upd, why
 
 
@@ -351,19 +352,20 @@ def _run_one(problem: Problem, state: State, facts: Facts, log: Log) -> tuple[Nu
     data, n_samples, step = (z, bu, du, float(facts.band[0])), len(z), 0
     alive, S_end = True, math.nan
     while step < n_samples:
-        if alive:
-            s, step, S_end = _stretch(s, data, c, step, log)
-            if step == n_samples:
-                break
+        s, step, S_end = _stretch(s, data, c, step, log)
+        if step == n_samples:
+            break
         before, S_end = s, c.H * s[1] * c.H + s[11]
         one = (z[step], bu[step], du[step], data[3])
-        s, loglik, upd, why = _float_step(problem, facts, c, s, one, (0, step, alive))
+        s, loglik, upd, why = _float_step(problem, facts, c, s, one, (0, step))
         if log.trajectory is not None:
-            log.trajectory.append((upd if alive else (math.nan,) * 5, None))
-        if alive:
-            log.loglik[0] += loglik
-        if why is not None:
+            log.trajectory.append((upd, None))
+        log.loglik[0] += loglik
+        if why is not None:  # the run keeps its numbers from before this step
             log.diverged_at[0], log.reasons[0], alive, s = step, why, False, before
+            if log.trajectory is not None:
+                log.trajectory.extend(((math.nan,) * 5, None) for _ in range(step + 1, n_samples))
+            break
         step += 1
     return tuple(np.array([v], dtype=np.float64) for v in s), [S_end if alive else math.nan]
 
@@ -371,16 +373,19 @@ def _run_one(problem: Problem, state: State, facts: Facts, log: Log) -> tuple[Nu
 def _lockstep(
     problem: Problem, facts: Facts, c: Constants, states: list[Numbers], data: Any, at: Any
 ) -> tuple[list[Any], list[tuple[int, str]]]:
-    """Step every run once (``at`` = step, alive flags, log): each run's numbers and
+    """Step every live run once (``at`` = step, alive flags, log): each run's numbers and
     trajectory entries, and the runs that just diverged with why."""
     step, alive, log = at
     z, bu, du, band = data
-    fresh, steps = [], []
+    fresh: list[tuple[int, str]] = []
+    steps: list[tuple[Numbers, tuple[float, ...]]] = []
     for r, s in enumerate(states):
+        if not alive[r]:  # a diverged run stays at its last good numbers
+            steps.append((s, (math.nan,) * 5))
+            continue
         one = (z[r][step], bu[r][step], du[r][step], band[r])
-        new, loglik, upd, why = _float_step(problem, facts, c, s, one, (r, step, alive[r]))
-        if alive[r]:
-            log.loglik[r] += loglik
+        new, loglik, upd, why = _float_step(problem, facts, c, s, one, (r, step))
+        log.loglik[r] += loglik
         if why is not None:
             fresh.append((r, why))
         steps.append((new, upd))
@@ -391,8 +396,8 @@ def _lockstep(
 
 
 def _run_floats(problem: Problem, state: State, facts: Facts, log: Log) -> tuple[Numbers, Any]:
-    """A few runs over Python floats, in lockstep (a step in which some run diverges rolls
-    back every diverged run, as the kernels do)."""
+    """A few runs over Python floats, in lockstep (a diverged run keeps its numbers from
+    before the step that diverged, as in the kernels)."""
     c = _constants(problem, facts)
     runs, n_samples, _ = problem.z.shape
     states = [tuple(float(a[r]) for a in _numbers(state)) for r in range(runs)]
@@ -404,7 +409,7 @@ def _run_floats(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
         for r, why in fresh:
             log.diverged_at[r], log.reasons[r], alive[r] = step, why, False
         last = states
-        states = [steps[r][0] if alive[r] or not fresh else states[r] for r in range(runs)]
+        states = [steps[r][0] if alive[r] else states[r] for r in range(runs)]
     S_last = [c.H * s[1] * c.H + s[11] if alive[r] else math.nan for r, s in enumerate(last)]
     return tuple(np.array(col, dtype=np.float64) for col in zip(*states, strict=True)), S_last
 
