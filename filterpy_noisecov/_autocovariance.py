@@ -13,6 +13,7 @@ from ._arguments import check_filter_gain, closed_loop_matrix
 from ._innovations import innovation_chunk
 from ._linalg import FloatArray, SchurForm
 from ._model import LinearModel
+from ._stein import rhs_block_size
 from ._validation import as_covariance, as_float_array, check_count, data_scale
 from .exceptions import DataError, DimensionError
 
@@ -160,8 +161,11 @@ class AutocovarianceMap:
         C[0] = H P H^T + R
         C[j] = H Fbar^j P H^T - H Fbar^(j-1) K_p R,   j >= 1
 
-    One Schur form of ``Fbar`` serves every Stein solve, so mapping ``k``
-    matrices costs ``O(k n^3)`` and never forms an ``n^2 x n^2`` matrix.
+    One real Schur form ``Fbar = U T U^T`` serves every Stein solve. The
+    solutions are computed a bounded block of matrices at a time and reduced at
+    once to their lags ``(H Fbar^j U) Y (U^T H^T)`` in Schur coordinates, so
+    mapping ``k`` matrices costs ``O(k n^3)``, never forms an ``n^2 x n^2``
+    matrix and never holds ``k`` solutions of size ``n x n``.
     """
 
     def __init__(self, model: LinearModel, filter_gain: FloatArray, n_lags: int) -> None:
@@ -179,6 +183,11 @@ class AutocovarianceMap:
             obs[j] = obs[j - 1] @ self.closed_loop
         self.observability = obs
         self.direct = obs[: max(n_lags - 1, 0)] @ self.predictor_gain  # H Fbar^(j-1) K_p
+        U = self.schur.real.U
+        self._left = obs.reshape(n_lags * p, n) @ U  # H Fbar^j U, all lags stacked
+        self._right = U.T @ model.H.T
+        self._reach = float(_norm2(obs).sum() * _norm2(model.H[None])[0])
+        self._direct_reach = 1.0 + float(_norm2(self.direct).sum()) if n_lags > 1 else 1.0
 
     def __call__(
         self, process: FloatArray, measurement: FloatArray
@@ -201,20 +210,81 @@ class AutocovarianceMap:
         direct ``R`` terms). A contribution far below its bound (round-off
         level) comes from a matrix the measurements cannot see.
         """
-        G, Kp, H = self.model.G, self.predictor_gain, self.model.H
+        p = self.model.n_outputs
         k1 = process.shape[0]
-        sources = np.concatenate([G @ process @ G.T, Kp @ measurement @ Kp.T], axis=0)
-        P = self.schur.solve_stein(sources)  # (k1 + k2, n, n)
-        C = np.einsum("jan,knb->kjab", self.observability, P @ H.T)
-        C_Q, C_R = C[:k1], C[k1:]
-        C_R[:, 0] += measurement
-        if self.n_lags > 1:
-            C_R[:, 1:] -= np.einsum("jab,kbc->kjac", self.direct, measurement)
-        reach = _norm2(self.observability).sum() * _norm2(H[None])[0]
-        bounds = np.linalg.norm(P, axis=(1, 2)) * reach
-        direct = 1.0 + _norm2(self.direct).sum() if self.n_lags > 1 else 1.0
-        bounds[k1:] += np.linalg.norm(measurement, axis=(1, 2)) * direct
-        return C_Q, C_R, np.asarray(bounds)
+        flat, bounds = self.stacked(process, measurement)
+        C = flat.reshape(-1, self.n_lags, p, p)
+        return C[:k1], C[k1:], bounds
+
+    def stacked(
+        self, process: FloatArray, measurement: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`contributions` as one ``(k1 + k2, n_lags * p * p)`` array (lags in C order)
+        and the bounds, computed in blocks of right-hand sides."""
+        model, n, p = self.model, self.model.n_states, self.model.n_outputs
+        k1, k2 = process.shape[0], measurement.shape[0]
+        out = np.empty((k1 + k2, self.n_lags * p * p))
+        bounds = np.empty(k1 + k2)
+        U = self.schur.real.U
+        groups = ((U.T @ model.G, process, 0), (U.T @ self.predictor_gain, measurement, k1))
+        for factor, thetas, offset in groups:
+            step = rhs_block_size(n, thetas.shape[0])
+            for first in range(0, thetas.shape[0], step):
+                block = np.asarray(thetas[first : first + step], dtype=np.float64)
+                rows = slice(offset + first, offset + first + block.shape[0])
+                Y = self.schur.real.solve_schur(_schur_sources(factor, block))
+                out[rows] = self._lags(Y)
+                bounds[rows] = np.sqrt(np.einsum("cir,cir->r", Y, Y)) * self._reach
+                if offset:
+                    self._add_direct(out[rows], block)
+                    bounds[rows] += np.linalg.norm(block, axis=(1, 2)) * self._direct_reach
+        return out, bounds
+
+    def _lags(self, Y: FloatArray) -> FloatArray:
+        """``vec C[j] = vec (H Fbar^j U) Y_r (U^T H^T)`` of each Schur-coordinate solution,
+        ``(m, n_lags * p * p)``."""
+        n, m = Y.shape[0], Y.shape[-1]
+        p = self.model.n_outputs
+        # (Y_r U^T H^T)[i, a] for all r: columns of Y are the leading axis.
+        right = (self._right.T @ Y.reshape(n, n * m)).reshape(p, n, m)
+        lags = self._left @ np.ascontiguousarray(right.transpose(1, 0, 2)).reshape(n, p * m)
+        return np.asarray(lags.reshape(-1, m).T)
+
+    def _add_direct(self, rows: FloatArray, measurement: FloatArray) -> None:
+        """The direct ``R`` terms: ``+R`` at lag 0, ``-H Fbar^(j-1) K_p R`` at lag ``j``."""
+        p, lags = self.model.n_outputs, self.n_lags
+        C = rows.reshape(-1, lags, p, p)
+        C[:, 0] += measurement
+        if lags > 1:
+            direct = self.direct.reshape((lags - 1) * p, p)
+            C[:, 1:] -= (direct @ measurement).reshape(-1, lags - 1, p, p)
+
+
+def _schur_sources(factor: FloatArray, theta: FloatArray) -> FloatArray:
+    """Sources ``V_r = B_u theta_r B_u^T`` (``B_u = U^T B``) in Schur coordinates, as an
+    ``(n, n, m)`` array with ``V[c, i, r] = V_r[i, c]``.
+
+    Basis matrices with at most two nonzero entries (diagonal and symmetric
+    bases: rank one or two) are built from outer products of columns of ``B_u``
+    in ``O(n^2)`` each; other matrices by two matrix products.
+    """
+    n, g = factor.shape
+    m = theta.shape[0]
+    flat = theta.reshape(m, g * g)
+    if m and g and int(np.count_nonzero(flat, axis=1).max()) <= 2:
+        run, entry = np.nonzero(flat)
+        slot = np.arange(run.size) - np.searchsorted(run, run)
+        a, b = np.zeros((2, m), dtype=np.intp), np.zeros((2, m), dtype=np.intp)
+        weight = np.zeros((2, m))
+        a[slot, run], b[slot, run] = entry // g, entry % g
+        weight[slot, run] = flat[run, entry]
+        V = np.zeros((n, n, m))
+        for t in range(2):
+            V += (factor[:, b[t]] * weight[t])[:, None, :] * factor[:, a[t]][None, :, :]
+        return V
+    half = (theta.reshape(m * g, g) @ factor.T).reshape(m, g, n)  # theta_r B_u^T
+    V = np.ascontiguousarray(half.transpose(2, 0, 1)).reshape(n * m, g) @ factor.T
+    return np.ascontiguousarray(V.reshape(n, m, n).transpose(0, 2, 1))
 
 
 def _norm2(stack: FloatArray) -> FloatArray:

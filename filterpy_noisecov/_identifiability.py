@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
+from numpy.typing import NDArray
 
 from ._linalg import FloatArray
 from ._model import CovarianceStructure, LinearModel, ResolvedStructure
@@ -30,10 +32,12 @@ from ._result import IdentifiabilityReport
 __all__ = [
     "MAX_DIRECTIONS_SHOWN",
     "Hint",
+    "ScaledQR",
     "Vocabulary",
     "candidate_fixes",
     "counting_bound",
     "describe_unidentifiable",
+    "factored_rank_test",
     "rank_test",
 ]
 
@@ -48,6 +52,45 @@ MAX_CANDIDATE_PARAMETERS = 400
 def counting_bound(n_states: int, n_outputs: int) -> int:
     """``n p + p (p + 1) / 2``: the most parameters the measurements can determine."""
     return n_states * n_outputs + n_outputs * (n_outputs + 1) // 2
+
+
+@dataclass(frozen=True, eq=False)
+class ScaledQR:
+    """Householder QR ``A / norms = Q R`` of a column-scaled design, kept in LAPACK's
+    compact form (the reflectors, never an explicit ``Q``).
+
+    One factorisation serves the rank test (the singular values of ``R`` are those
+    of the scaled design) and the unconstrained least squares.
+    """
+
+    qr: FloatArray
+    tau: FloatArray
+    norms: FloatArray
+
+    @classmethod
+    def of(cls, matrix: FloatArray, norms: FloatArray) -> ScaledQR:
+        """Factor ``matrix / norms`` (needs at least as many rows as columns)."""
+        scaled = np.asfortranarray(matrix / norms)
+        (qr, tau), _ = scipy.linalg.qr(scaled, mode="raw", overwrite_a=True, check_finite=False)
+        return cls(np.asarray(qr), np.asarray(tau), np.asarray(norms))
+
+    @property
+    def r(self) -> FloatArray:
+        """The triangular factor ``R`` (``k x k``)."""
+        k = self.qr.shape[1]
+        return np.triu(self.qr[:k])
+
+    def solve(self, rhs: FloatArray) -> FloatArray:
+        """Least-squares ``theta`` (unscaled) of each row of a ``(n_runs, n_rows)`` array."""
+        k = self.qr.shape[1]
+        c = np.array(rhs.T, dtype=np.float64, order="F")  # a copy: dormqr overwrites it
+        ormqr = scipy.linalg.lapack.dormqr
+        lwork = int(ormqr("L", "T", self.qr, self.tau, c, -1)[1][0])
+        qtb, _, info = ormqr("L", "T", self.qr, self.tau, c, max(lwork, 1), overwrite_c=1)
+        if info != 0:  # pragma: no cover - LAPACK argument errors only
+            raise np.linalg.LinAlgError(f"dormqr failed (info = {info})")
+        theta = scipy.linalg.solve_triangular(self.r, qtb[:k], check_finite=False)
+        return np.asarray(theta.T / self.norms)
 
 
 def rank_test(
@@ -72,11 +115,55 @@ def rank_test(
         The norm each column would have without cancellation (``None``: only
         exactly zero columns count as negligible).
     """
+    return factored_rank_test(matrix, names, rtol, column_bounds)[0]
+
+
+def factored_rank_test(
+    matrix: FloatArray,
+    names: tuple[str, ...],
+    rtol: float,
+    column_bounds: FloatArray | None = None,
+) -> tuple[IdentifiabilityReport, ScaledQR | None]:
+    """:func:`rank_test` and, for a full-rank design, the QR it was decided with.
+
+    A tall design with no negligible column is factored once (``A / norms = Q R``)
+    and its singular values are those of ``R``; only a rank-deficient one is
+    decomposed by the SVD of the scaled design itself, for its null space.
+    """
     k = matrix.shape[1]
     norms = np.linalg.norm(matrix, axis=0)
     bounds = norms if column_bounds is None else np.maximum(column_bounds, norms)
     negligible = norms <= rtol * bounds
     negligible |= norms == 0.0
+    if k and not np.any(negligible) and matrix.shape[0] >= k:
+        factor = ScaledQR.of(matrix, norms)
+        sing = scipy.linalg.svdvals(factor.r, check_finite=False)
+        top = float(sing[0])
+        if top > 0 and np.all(sing > rtol * top):
+            report = IdentifiabilityReport(
+                identifiable=True,
+                rank=k,
+                n_parameters=k,
+                condition_number=float(top / sing[-1]),
+                singular_values=np.asarray(sing),
+                parameter_names=names,
+                null_space=np.zeros((k, 0)),
+                rtol=rtol,
+                negligible=(),
+            )
+            return report, factor
+    return _svd_rank_test(matrix, names, rtol, norms, negligible), None
+
+
+def _svd_rank_test(
+    matrix: FloatArray,
+    names: tuple[str, ...],
+    rtol: float,
+    norms: FloatArray,
+    negligible: NDArray[np.bool_],
+) -> IdentifiabilityReport:
+    """The rank test by the SVD of the scaled design (its null space for the report)."""
+    k = matrix.shape[1]
     kept = np.nonzero(~negligible)[0]
     scaled = matrix[:, kept] / norms[kept]
     if kept.size:

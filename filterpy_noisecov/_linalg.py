@@ -1,10 +1,11 @@
 """Linear-algebra kernels shared by the estimators.
 
-The two workhorses both rest on one complex Schur form ``A = U T U^H``:
+The two workhorses both rest on one Schur form of ``A``:
 
 * :class:`SchurForm.solve_stein` solves many Stein (discrete Lyapunov)
-  equations ``X = A X A^T + W`` at once, column by column on the triangular
-  factor: ``O(n^3)`` per right-hand side and never an ``n^2 x n^2`` matrix.
+  equations ``X = A X A^T + W``, on the real quasi-triangular form in blocks of
+  right-hand sides (:mod:`filterpy_noisecov._stein`): ``O(n^3)`` per right-hand
+  side and never an ``n^2 x n^2`` matrix.
 * :class:`SchurForm.recursion` runs ``x[k+1] = A x[k] + d[k]`` over a whole log
   (or a batch of logs) with one first-order ``scipy.signal.lfilter`` per state,
   back-substituting the triangular coupling: no Python loop over samples.
@@ -16,6 +17,8 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 from numpy.typing import NDArray
+
+from ._stein import RealSchurStein, rhs_block_size
 
 __all__ = [
     "BOUNDARY_RTOL",
@@ -162,7 +165,8 @@ def _small_inverse(matrices: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 class SchurForm:
-    """Complex Schur form ``A = U T U^H`` of a real square matrix, reused by many solves.
+    """Schur forms of a real square matrix, reused by many solves: the complex one
+    ``A = U T U^H`` (the recursions) and the real one in :attr:`real` (the Stein solves).
 
     Parameters
     ----------
@@ -174,6 +178,8 @@ class SchurForm:
         self.matrix = np.asarray(matrix, dtype=np.float64)
         self.n = self.matrix.shape[0]
         T, U = scipy.linalg.schur(self.matrix, output="real")
+        #: The real quasi-triangular form, for the Stein solves (no complex arithmetic).
+        self.real = RealSchurStein(T, U)
         #: True when every eigenvalue is real, so all arithmetic stays real (faster).
         self.is_real = bool(np.all(np.diag(T, -1) == 0.0)) if self.n > 1 else True
         if not self.is_real:
@@ -191,27 +197,19 @@ class SchurForm:
         """Solve ``X = A X A^T + W`` for each ``W`` in a ``(m, n, n)`` stack.
 
         Requires ``|lambda_i lambda_j| != 1`` for all eigenvalue pairs (true when
-        ``A`` is stable). With ``Y = U^H X U`` the equation becomes
-        ``Y - T Y T^H = U^H W U``; column ``j`` of ``Y`` then solves the
-        triangular system ``(I - conj(T_jj) T) y_j = w_j + T sum_{l>j} conj(T_jl) y_l``.
+        ``A`` is stable). Solved on the real Schur form in blocks of right-hand
+        sides (see :mod:`filterpy_noisecov._stein`); the result is symmetrised.
         """
         rhs = np.asarray(rhs, dtype=np.float64)
         n = self.n
         if n == 0:
             return np.zeros_like(rhs)
-        U, T = self.U, self.T
-        W = U.conj().T @ rhs @ U  # (m, n, n)
-        Y = np.zeros_like(W)
-        eye = np.eye(n)
-        for j in range(n - 1, -1, -1):
-            col = W[:, :, j]
-            if j < n - 1:
-                coupling = Y[:, :, j + 1 :] @ T[j, j + 1 :].conj()  # (m, n)
-                col = col + coupling @ T.T
-            system = eye - np.conj(T[j, j]) * T
-            Y[:, :, j] = scipy.linalg.solve_triangular(system, col.T, lower=False).T
-        X = (U @ Y @ U.conj().T).real
-        return np.asarray(0.5 * (X + np.swapaxes(X, -1, -2)), dtype=np.float64)
+        out = np.empty(rhs.shape)
+        step = rhs_block_size(n, rhs.shape[0])
+        for first in range(0, rhs.shape[0], step):
+            X = self.real.solve(rhs[first : first + step])
+            out[first : first + step] = 0.5 * (X + np.swapaxes(X, -1, -2))
+        return out
 
     def recursion(self, drive: FloatArray, initial: FloatArray) -> FloatArray:
         """Run ``x[k+1] = A x[k] + d[k]`` from ``x[0] = initial``.

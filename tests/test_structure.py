@@ -246,7 +246,7 @@ def test_every_module_declares_all():
 
 #: Data flows downwards: a module may import only modules of its own or a lower layer.
 LAYERS = [
-    {"exceptions", "_warnings", "_linalg"},
+    {"exceptions", "_warnings", "_linalg", "_stein"},
     {"_validation", "_batching"},
     {"_model", "_result"},
     {"_arguments", "_parametrisation", "_identifiability", "_uncertainty", "_psd_lstsq"},

@@ -16,10 +16,12 @@ from .._autocovariance import AutocovarianceMap
 from .._gain import burn_in_for
 from .._identifiability import (
     Candidate,
+    ScaledQR,
     Vocabulary,
     candidate_fixes,
     counting_bound,
     describe_unidentifiable,
+    factored_rank_test,
     rank_test,
     verified,
 )
@@ -144,6 +146,8 @@ class CMDesign:
     n_lags: int
     identifiability: IdentifiabilityReport
     model: LinearModel
+    #: QR of the column-scaled matrix from the rank test (None when it was not full rank).
+    factor: ScaledQR | None = None
 
 
 def identifiability_report(
@@ -164,18 +168,20 @@ def cm_design(
     *,
     rank_rtol: float = DEFAULT_RANK_RTOL,
 ) -> CMDesign:
-    """Build the design matrix by Stein solves (one Schur form) and test its rank."""
+    """Build the design matrix by Stein solves (one Schur form) and test its rank.
+
+    The columns are computed straight into one ``(k, rows)`` array (the design
+    is its transpose, no copy), and the QR the rank test factors is kept for
+    the least squares.
+    """
     mapping = AutocovarianceMap(model, filter_gain, n_lags)
-    C_Q, C_R, bounds = mapping.contributions(
-        np.concatenate([structure.Q.basis, structure.Q.offset[None]]),
-        np.concatenate([structure.R.basis, structure.R.offset[None]]),
-    )
-    matrix = np.concatenate([C_Q[:-1], C_R[:-1]]).reshape(structure.n_parameters, -1).T
-    offset = C_Q[-1] + C_R[-1]
-    k_q = structure.Q.n_parameters
-    column_bounds = np.concatenate([bounds[:k_q], bounds[k_q + 1 : -1]])
-    report = identifiability_report(matrix, structure.names, rank_rtol, column_bounds)
-    return CMDesign(matrix, offset, structure, filter_gain, n_lags, report, model)
+    columns, column_bounds = mapping.stacked(structure.Q.basis, structure.R.basis)
+    offsets, _ = mapping.stacked(structure.Q.offset[None], structure.R.offset[None])
+    matrix = columns.T
+    p = model.n_outputs
+    offset = (offsets[0] + offsets[1]).reshape(n_lags, p, p)
+    report, factor = factored_rank_test(matrix, structure.names, rank_rtol, column_bounds)
+    return CMDesign(matrix, offset, structure, filter_gain, n_lags, report, model, factor)
 
 
 #: How the fixes of an unidentifiable structure are spelled for Python callers.

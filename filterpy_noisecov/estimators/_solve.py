@@ -6,11 +6,11 @@ from dataclasses import replace
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
-import scipy.linalg
 
 from .._arguments import closed_loop_matrix
 from .._batching import Batch
 from .._gain import burn_in_for
+from .._identifiability import ScaledQR
 from .._linalg import FloatArray, boundary_mask, project_psd, smallest_eigenvalues
 from .._model import LinearModel, ResolvedStructure
 from .._psd_lstsq import psd_constrained_lstsq
@@ -163,9 +163,10 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
     """Unconstrained solution of every run, then the PSD-constrained one where it is indefinite."""
     A, structure = design.matrix, design.structure
     n_runs = rhs.shape[0]
-    col = np.linalg.norm(A, axis=0)
-    q_fac, r_fac = np.linalg.qr(A / col)
-    theta_u = scipy.linalg.solve_triangular(r_fac, q_fac.T @ rhs.T).T / col
+    factor = design.factor  # the rank test's QR of the same column-scaled matrix
+    if factor is None:
+        factor = ScaledQR.of(A, np.linalg.norm(A, axis=0))
+    theta_u = factor.solve(rhs)
     mins, relative = smallest_eigenvalues(*structure.split(theta_u))
     indefinite = np.any(relative < -1e-12, axis=-1)
     theta = theta_u.copy()
