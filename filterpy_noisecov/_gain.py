@@ -188,7 +188,9 @@ def burn_in_for(
     the cost is ``O(n^3 log b)`` whatever the cap (a step-by-step search cost
     ``O(n^3 b)``). It is the smallest such ``b`` whenever the norm of the powers
     decreases, as it does for the filters here; otherwise a ``b`` at which the
-    norm has crossed ``decay``.
+    norm has crossed ``decay``. Each candidate is first judged by ``O(n^2)``
+    bounds on the spectral norm (:func:`_norm_at_most`); the SVD runs only
+    when they cannot settle it, so the answer is the one the SVD gives.
     """
     limit = int(BURN_IN_MAX_FRACTION * n_samples) if cap is None else int(cap)
     n = closed_loop.shape[0]
@@ -196,7 +198,7 @@ def burn_in_for(
         return 0
 
     def small(power: FloatArray) -> bool:
-        return bool(np.linalg.norm(power, 2) <= decay)
+        return _norm_at_most(power, decay)
 
     squares = [np.asarray(closed_loop, dtype=np.float64)]  # A^(2^j)
     while not small(squares[-1]) and 2 ** (len(squares) - 1) < limit:
@@ -219,6 +221,32 @@ def burn_in_for(
         else:
             low, low_power = middle, power
     return int(min(high, limit))
+
+
+#: Relative margin by which a bound must clear the threshold to settle it without the SVD
+#: (far above the round-off of the bounds and of the SVD's largest singular value).
+NORM_BOUND_MARGIN = 1e-8
+
+
+def _norm_at_most(matrix: FloatArray, threshold: float) -> bool:
+    """``||matrix||_2 <= threshold``, by cheap bounds where they settle it, else the SVD.
+
+    ``max_j ||a_j|| <= ||A||_2`` and ``||A||_F / sqrt(n) <= ||A||_2 <=
+    min(||A||_F, sqrt(||A||_1 ||A||_inf))``; a bound that clears the threshold by
+    ``NORM_BOUND_MARGIN`` decides exactly as the SVD would.
+    """
+    with np.errstate(all="ignore"):
+        columns = np.sqrt(np.einsum("ij,ij->j", matrix, matrix))
+        frobenius = float(np.sqrt(np.sum(columns * columns)))
+        one, inf = float(np.abs(matrix).sum(axis=0).max()), float(np.abs(matrix).sum(axis=1).max())
+    if np.isfinite(frobenius):
+        upper = min(frobenius, float(np.sqrt(one * inf)))
+        lower = max(float(columns.max()), frobenius / np.sqrt(min(matrix.shape)))
+        if upper <= threshold * (1.0 - NORM_BOUND_MARGIN):
+            return True
+        if lower >= threshold * (1.0 + NORM_BOUND_MARGIN):
+            return False
+    return bool(np.linalg.norm(matrix, 2) <= threshold)
 
 
 def transient_left(closed_loop: FloatArray, steps: int) -> float:

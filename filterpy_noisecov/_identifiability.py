@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
@@ -30,6 +31,7 @@ from ._model import CovarianceStructure, LinearModel, ResolvedStructure
 from ._result import IdentifiabilityReport
 
 __all__ = [
+    "CHOLESKY_QR_MAX_CONDITION",
     "MAX_DIRECTIONS_SHOWN",
     "Hint",
     "ScaledQR",
@@ -54,43 +56,75 @@ def counting_bound(n_states: int, n_outputs: int) -> int:
     return n_states * n_outputs + n_outputs * (n_outputs + 1) // 2
 
 
+#: CholeskyQR2 is used (and trusted) only below this condition number of the scaled
+#: design (backward stable there: the first Gram matrix keeps ~ cond^2 eps << 1).
+CHOLESKY_QR_MAX_CONDITION = 1e6
+
+
 @dataclass(frozen=True, eq=False)
 class ScaledQR:
-    """Householder QR ``A / norms = Q R`` of a column-scaled design, kept in LAPACK's
-    compact form (the reflectors, never an explicit ``Q``).
+    """QR ``A / norms = Q R`` of a column-scaled design, shared by the rank test (the
+    singular values of ``R`` are those of the scaled design) and the least squares.
 
-    One factorisation serves the rank test (the singular values of ``R`` are those
-    of the scaled design) and the unconstrained least squares.
+    Well-conditioned designs are factored by CholeskyQR2 (two Gram matrices, two
+    Cholesky factors, one triangular solve: matrix-matrix products throughout,
+    several times faster than Householder QR for tall designs), keeping ``Q``;
+    others by Householder QR in LAPACK's compact form (``reflectors``).
     """
 
-    qr: FloatArray
-    tau: FloatArray
+    r: FloatArray
     norms: FloatArray
+    q: FloatArray | None = None
+    reflectors: tuple[FloatArray, FloatArray] | None = None
 
     @classmethod
-    def of(cls, matrix: FloatArray, norms: FloatArray) -> ScaledQR:
+    def of(cls, matrix: FloatArray, norms: FloatArray, *, householder: bool = False) -> ScaledQR:
         """Factor ``matrix / norms`` (needs at least as many rows as columns)."""
         scaled = np.asfortranarray(matrix / norms)
+        if not householder:
+            factor = _cholesky_qr2(scaled, norms)
+            if factor is not None:
+                return factor
+            scaled = np.asfortranarray(matrix / norms)  # CholeskyQR2 overwrote it
         (qr, tau), _ = scipy.linalg.qr(scaled, mode="raw", overwrite_a=True, check_finite=False)
-        return cls(np.asarray(qr), np.asarray(tau), np.asarray(norms))
-
-    @property
-    def r(self) -> FloatArray:
-        """The triangular factor ``R`` (``k x k``)."""
-        k = self.qr.shape[1]
-        return np.triu(self.qr[:k])
+        k = qr.shape[1]
+        return cls(np.triu(qr[:k]), np.asarray(norms), reflectors=(np.asarray(qr), tau))
 
     def solve(self, rhs: FloatArray) -> FloatArray:
         """Least-squares ``theta`` (unscaled) of each row of a ``(n_runs, n_rows)`` array."""
-        k = self.qr.shape[1]
-        c = np.array(rhs.T, dtype=np.float64, order="F")  # a copy: dormqr overwrites it
-        ormqr = scipy.linalg.lapack.dormqr
-        lwork = int(ormqr("L", "T", self.qr, self.tau, c, -1)[1][0])
-        qtb, _, info = ormqr("L", "T", self.qr, self.tau, c, max(lwork, 1), overwrite_c=1)
-        if info != 0:  # pragma: no cover - LAPACK argument errors only
-            raise np.linalg.LinAlgError(f"dormqr failed (info = {info})")
+        k = self.r.shape[0]
+        if self.q is not None:
+            qtb = self.q.T @ rhs.T
+        else:
+            assert self.reflectors is not None
+            qr, tau = self.reflectors
+            c = np.array(rhs.T, dtype=np.float64, order="F")  # a copy: dormqr overwrites it
+            ormqr = scipy.linalg.lapack.dormqr
+            lwork = int(ormqr("L", "T", qr, tau, c, -1)[1][0])
+            qtb, _, info = ormqr("L", "T", qr, tau, c, max(lwork, 1), overwrite_c=1)
+            if info != 0:  # pragma: no cover - LAPACK argument errors only
+                raise np.linalg.LinAlgError(f"dormqr failed (info = {info})")
         theta = scipy.linalg.solve_triangular(self.r, qtb[:k], check_finite=False)
         return np.asarray(theta.T / self.norms)
+
+
+def _cholesky_qr2(scaled: FloatArray, norms: FloatArray) -> ScaledQR | None:
+    """CholeskyQR2 of a Fortran-ordered tall matrix (overwritten by ``Q``), or None when
+    the matrix is too ill-conditioned for it."""
+    blas, lapack = scipy.linalg.blas, scipy.linalg.lapack
+    r1, info = lapack.dpotrf(blas.dsyrk(1.0, scaled, trans=1), lower=0, clean=1)
+    if info != 0:
+        return None
+    rcond, info = lapack.dtrcon(r1, norm="1", uplo="U")
+    if info != 0 or not rcond * CHOLESKY_QR_MAX_CONDITION > 1.0:
+        return None
+    q = blas.dtrsm(1.0, r1, scaled, side=1, lower=0, overwrite_b=1)  # A R1^-1
+    r2, info = lapack.dpotrf(blas.dsyrk(1.0, q, trans=1), lower=0, clean=1)
+    if info != 0:  # pragma: no cover - Q1 is orthonormal to ~cond^2 eps here
+        return None
+    q = blas.dtrsm(1.0, r2, q, side=1, lower=0, overwrite_b=1)
+    r = blas.dtrmm(1.0, r2, r1, lower=0)  # R2 R1
+    return ScaledQR(np.asarray(r), np.asarray(norms), q=np.asarray(q))
 
 
 def rank_test(
@@ -137,7 +171,10 @@ def factored_rank_test(
     negligible |= norms == 0.0
     if k and not np.any(negligible) and matrix.shape[0] >= k:
         factor = ScaledQR.of(matrix, norms)
-        sing = scipy.linalg.svdvals(factor.r, check_finite=False)
+        sing = _singular_values(factor.r)
+        if factor.q is not None and not sing[0] <= CHOLESKY_QR_MAX_CONDITION * sing[-1]:
+            factor = ScaledQR.of(matrix, norms, householder=True)  # past CholeskyQR2's range
+            sing = _singular_values(factor.r)
         top = float(sing[0])
         if top > 0 and np.all(sing > rtol * top):
             report = IdentifiabilityReport(
@@ -153,6 +190,14 @@ def factored_rank_test(
             )
             return report, factor
     return _svd_rank_test(matrix, names, rtol, norms, negligible), None
+
+
+def _singular_values(r: FloatArray) -> FloatArray:
+    """Singular values of a triangular factor, largest first (values only: gesvd is the
+    faster driver for them)."""
+    return np.asarray(
+        scipy.linalg.svd(r, compute_uv=False, check_finite=False, lapack_driver="gesvd")
+    )
 
 
 def _svd_rank_test(
