@@ -7,13 +7,16 @@ with ``constraint="none"``. Reported: wall time of the estimate, the traced
 peak (``tracemalloc``, a second run) and the process's peak RSS, the time of the
 design build (blocked Stein solves) and of the factorisation shared by the rank
 test and the solve, and, for small n, the former complex-Schur kernel's design
-build measured in the same process for comparison.
+build measured in the same process for comparison. The CPU time and the load
+average go with each row: on a shared machine the wall time of the
+single-thread rows is inflated by the load, their CPU time much less so.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import multiprocessing
+import os
 import resource
 import sys
 import time
@@ -73,9 +76,9 @@ def _case(n: int, p: int, r_structure: str, threads: int | None, old: bool) -> d
         def estimate() -> Any:
             return estimate_cm(model, z, filter_gain=L, structure=structure, constraint="none")
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         est = estimate()
-        seconds = time.perf_counter() - t0
+        seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
         mapping = AutocovarianceMap(model, L, est.n_lags)
         t0 = time.perf_counter()
         columns, bounds = mapping.stacked(resolved.Q.basis, resolved.R.basis)
@@ -95,6 +98,8 @@ def _case(n: int, p: int, r_structure: str, threads: int | None, old: bool) -> d
         "threads": "1" if threads == 1 else "default",
         "n_parameters": resolved.n_parameters,
         "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
+        "load_average": os.getloadavg()[0],
         "peak_mib": traced,
         "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "design_seconds": design_seconds,
@@ -131,15 +136,16 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"### CM design at large n (N = {result['n_samples']}, unconstrained solve)",
         "",
-        "| case | BLAS threads | parameters | estimate | traced peak | peak RSS | design build "
-        "| rank test + QR (share) | former design build |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| case | BLAS threads | parameters | estimate (CPU) | load | traced peak | peak RSS "
+        "| design build | rank test + QR (share) | former design build |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         old = "-" if r["old_design_seconds"] is None else f"{r['old_design_seconds']:.2f} s"
         lines.append(
-            f"| {r['case']} | {r['threads']} | {r['n_parameters']} | {r['seconds']:.2f} s | "
-            f"{r['peak_mib']:.0f} MiB | {r['rss_mib']:.0f} MiB | {r['design_seconds']:.2f} s | "
+            f"| {r['case']} | {r['threads']} | {r['n_parameters']} | {r['seconds']:.2f} s "
+            f"({r['cpu_seconds']:.2f} s) | {r['load_average']:.1f} | {r['peak_mib']:.0f} MiB | "
+            f"{r['rss_mib']:.0f} MiB | {r['design_seconds']:.2f} s | "
             f"{r['factor_seconds']:.2f} s ({100 * r['solve_share']:.0f} %) | {old} |"
         )
     return "\n".join(lines)

@@ -278,10 +278,11 @@ def _schur_sources(factor: FloatArray, theta: FloatArray) -> FloatArray:
         weight = np.zeros((2, m))
         a[slot, run], b[slot, run] = entry // g, entry % g
         weight[slot, run] = flat[run, entry]
-        V = np.zeros((n, n, m))
-        for t in range(2):
-            V += (factor[:, b[t]] * weight[t])[:, None, :] * factor[:, a[t]][None, :, :]
-        return V
+        V = np.empty((n, n, m))  # C order: the Stein kernel works on it in place
+        np.multiply((factor[:, b[0]] * weight[0])[:, None, :], factor[:, a[0]][None, :, :], out=V)
+        if np.any(weight[1]):  # diagonal bases are rank one: one outer product each
+            V += (factor[:, b[1]] * weight[1])[:, None, :] * factor[:, a[1]][None, :, :]
+        return np.asarray(V)
     half = (theta.reshape(m * g, g) @ factor.T).reshape(m, g, n)  # theta_r B_u^T
     V = np.ascontiguousarray(half.transpose(2, 0, 1)).reshape(n * m, g) @ factor.T
     return np.ascontiguousarray(V.reshape(n, m, n).transpose(0, 2, 1))

@@ -68,13 +68,15 @@ class ScaledQR:
 
     Well-conditioned designs are factored by CholeskyQR2 (two Gram matrices, two
     Cholesky factors, one triangular solve: matrix-matrix products throughout,
-    several times faster than Householder QR for tall designs), keeping ``Q``;
-    others by Householder QR in LAPACK's compact form (``reflectors``).
+    several times faster than Householder QR for tall designs), keeping
+    ``Q = Q1 R2^-1`` as ``q = Q1`` and ``correction = R2``; others by Householder
+    QR in LAPACK's compact form (``reflectors``).
     """
 
     r: FloatArray
     norms: FloatArray
     q: FloatArray | None = None
+    correction: FloatArray | None = None
     reflectors: tuple[FloatArray, FloatArray] | None = None
 
     @classmethod
@@ -93,8 +95,10 @@ class ScaledQR:
     def solve(self, rhs: FloatArray) -> FloatArray:
         """Least-squares ``theta`` (unscaled) of each row of a ``(n_runs, n_rows)`` array."""
         k = self.r.shape[0]
-        if self.q is not None:
-            qtb = self.q.T @ rhs.T
+        if self.q is not None and self.correction is not None:
+            qtb = scipy.linalg.solve_triangular(
+                self.correction, self.q.T @ rhs.T, trans="T", check_finite=False
+            )
         else:
             assert self.reflectors is not None
             qr, tau = self.reflectors
@@ -122,9 +126,8 @@ def _cholesky_qr2(scaled: FloatArray, norms: FloatArray) -> ScaledQR | None:
     r2, info = lapack.dpotrf(blas.dsyrk(1.0, q, trans=1), lower=0, clean=1)
     if info != 0:  # pragma: no cover - Q1 is orthonormal to ~cond^2 eps here
         return None
-    q = blas.dtrsm(1.0, r2, q, side=1, lower=0, overwrite_b=1)
-    r = blas.dtrmm(1.0, r2, r1, lower=0)  # R2 R1
-    return ScaledQR(np.asarray(r), np.asarray(norms), q=np.asarray(q))
+    r = blas.dtrmm(1.0, r2, r1, lower=0)  # R2 R1; Q = Q1 R2^-1 is applied, never formed
+    return ScaledQR(np.asarray(r), np.asarray(norms), q=np.asarray(q), correction=np.asarray(r2))
 
 
 def rank_test(

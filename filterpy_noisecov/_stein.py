@@ -36,7 +36,7 @@ STEIN_BLOCK_BYTES = 2**26
 #: Columns per panel: the coupling to solved columns is one product per panel.
 PANEL_COLUMNS = 32
 #: The per-column triangular systems are kept (not rebuilt per block) up to this size.
-SYSTEM_CACHE_BYTES = 2**27
+SYSTEM_CACHE_BYTES = 2**28
 
 
 def rhs_block_size(n: int, total: int) -> int:
@@ -117,7 +117,9 @@ class RealSchurStein:
         return np.asarray(x.T.reshape(m, n, size).transpose(2, 1, 0))
 
     def solve_schur(self, Y: _Array) -> _Array:
-        """Solve ``Y - T Y T^T = V`` in place; ``Y`` is ``(n, n, m)`` holding ``V[c, i, r]``."""
+        """Solve ``Y - T Y T^T = V``; ``Y`` is ``(n, n, m)`` holding ``V[c, i, r]``, overwritten
+        (when C-contiguous; otherwise a contiguous copy is) and returned."""
+        Y = np.ascontiguousarray(Y)
         n = self.n
         if n == 0 or Y.shape[-1] == 0:
             return Y

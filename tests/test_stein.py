@@ -13,6 +13,7 @@ from filterpy_noisecov._gain import burn_in_for
 from filterpy_noisecov._identifiability import ScaledQR, factored_rank_test, rank_test
 from filterpy_noisecov._linalg import SchurForm, symmetric_basis
 from filterpy_noisecov._stein import RealSchurStein, diagonal_blocks
+from filterpy_noisecov.estimators._design import observability_index
 from filterpy_noisecov.testing.strategies import build_stable_matrix
 
 
@@ -215,3 +216,37 @@ def test_burn_in_is_the_smallest_step_for_normal_matrices():
     A = np.diag([0.9, -0.5, 0.2])
     want = next(b for b in range(1, 200) if np.linalg.norm(np.linalg.matrix_power(A, b), 2) <= 0.01)
     assert burn_in_for(A, 10_000) == want == 44
+
+
+@pytest.mark.parametrize("condition", [1e2, 1e5, 1e8])
+def test_both_factorisations_agree_with_the_svd(condition):
+    rng = np.random.default_rng(int(np.log10(condition)))
+    U, _ = np.linalg.qr(rng.standard_normal((120, 12)))
+    V, _ = np.linalg.qr(rng.standard_normal((12, 12)))
+    A = (U * np.logspace(0, -np.log10(condition), 12)) @ V.T
+    norms = np.linalg.norm(A, axis=0)
+    rhs = rng.standard_normal((2, 120))
+    ref = np.linalg.lstsq(A / norms, rhs.T, rcond=None)[0].T
+    sing = np.linalg.svd(A / norms, compute_uv=False)
+    report, factor = factored_rank_test(A, tuple("abcdefghijkl"), 1e-9)
+    assert factor is not None
+    assert (factor.q is None) == (sing[0] / sing[-1] > 1e6)  # Householder past CholeskyQR2
+    for qr in (factor, ScaledQR.of(A, norms, householder=True)):
+        theta = qr.solve(rhs) * norms
+        assert np.allclose(theta, ref, rtol=1e-14 * condition, atol=1e-15 * condition)
+    assert np.allclose(report.singular_values, sing, rtol=0, atol=1e-14 * sing[0])
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(1, 8), st.integers(1, 3), st.integers(0, 2**32 - 1), st.booleans())
+def test_observability_index_is_the_first_full_rank_stack(n, p, seed, repeated):
+    rng = np.random.default_rng(seed)
+    F = np.diag(rng.choice([0.5, 0.9], n)) if repeated else rng.standard_normal((n, n))
+    model = LinearModel(F, rng.standard_normal((p, n)))
+    blocks = [model.H]
+    for _ in range(n - 1):
+        blocks.append(blocks[-1] @ model.F)
+    stacked = np.vstack(blocks)
+    ranks = [np.linalg.matrix_rank(stacked[: nu * p]) for nu in range(1, n + 1)]
+    want = next((nu for nu, r in enumerate(ranks, start=1) if r == n), None)
+    assert observability_index(model) == want

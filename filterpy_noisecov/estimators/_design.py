@@ -64,7 +64,13 @@ def observability_index(model: LinearModel) -> int | None:
 
     if not full_rank(n):
         return None
-    low, high = 0, n  # the rank grows with nu: bisect (log n rank tests, not n)
+    # The rank grows with nu, and nu p < n rows cannot have rank n: gallop up from there
+    # (small stacks first), then bisect; O(log nu) rank tests, none of a needlessly tall stack.
+    low, high = max(0, -(-n // max(p, 1)) - 1), n
+    step = 1
+    while low + step < high and not full_rank(low + step):
+        low, step = low + step, 2 * step
+    high = min(high, low + step)
     while high - low > 1:
         mid = (low + high) // 2
         low, high = (low, mid) if full_rank(mid) else (mid, high)
