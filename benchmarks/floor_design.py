@@ -29,9 +29,16 @@ from bench_cm import peak_memory
 from bench_scale import _model
 from threadpoolctl import threadpool_limits
 
-from filterpy_noisecov import NoiseStructure, estimate_cm, simulate, steady_state_gain
+from filterpy_noisecov import (
+    LinearModel,
+    NoiseStructure,
+    estimate_cm,
+    simulate,
+    steady_state_gain,
+)
 from filterpy_noisecov._autocovariance import AutocovarianceMap
 from filterpy_noisecov._identifiability import factored_rank_test
+from filterpy_noisecov._linalg import spectral_radius
 from filterpy_noisecov._model import resolve_noise_structure
 
 N_SAMPLES = 10_000
@@ -67,6 +74,9 @@ def _case(n: int, p: int, r_structure: str, threads: int | None, old: bool) -> d
     """One case, in its own process."""
     warnings.simplefilter("ignore")
     model, Q, R = _model(n, p, n)
+    rho = spectral_radius(model.F)
+    if rho >= 0.99:  # build_stable_matrix's radius drifts at n = 256: rescale to 0.95
+        model = LinearModel(model.F * (0.95 / rho), model.H)
     L = steady_state_gain(model, Q, R).filter_gain
     z = simulate(model, Q, R, N_SAMPLES, rng=3)
     structure = NoiseStructure(Q="diagonal", R=r_structure)

@@ -99,8 +99,9 @@ class ScaledQR:
             qtb = scipy.linalg.solve_triangular(
                 self.correction, self.q.T @ rhs.T, trans="T", check_finite=False
             )
+        elif self.reflectors is None:
+            raise ValueError("a ScaledQR needs either q and correction or reflectors")
         else:
-            assert self.reflectors is not None
             qr, tau = self.reflectors
             c = np.array(rhs.T, dtype=np.float64, order="F")  # a copy: dormqr overwrites it
             ormqr = scipy.linalg.lapack.dormqr
