@@ -70,7 +70,9 @@ def _old_design(mapping: AutocovarianceMap, process: np.ndarray, measurement: np
     return np.einsum("jan,knb->kjab", mapping.observability, P @ model.H.T)
 
 
-def _case(n: int, p: int, r_structure: str, threads: int | None, old: bool) -> dict[str, Any]:
+def _case(
+    n: int, p: int, r_structure: str, threads: int | None, old: bool, n_lags: int | None = None
+) -> dict[str, Any]:
     """One case, in its own process."""
     warnings.simplefilter("ignore")
     model, Q, R = _model(n, p, n)
@@ -84,7 +86,9 @@ def _case(n: int, p: int, r_structure: str, threads: int | None, old: bool) -> d
     with threadpool_limits(threads):
 
         def estimate() -> Any:
-            return estimate_cm(model, z, filter_gain=L, structure=structure, constraint="none")
+            return estimate_cm(
+                model, z, filter_gain=L, structure=structure, constraint="none", n_lags=n_lags
+            )
 
         t0, c0 = time.perf_counter(), time.process_time()
         est = estimate()
@@ -135,7 +139,10 @@ def run(quick: bool = False) -> dict[str, Any]:
             (128, 64, "diagonal", 1, False),
             (128, 64, "full", 1, False),
             (128, 64, "full", None, False),
-            (256, 128, "diagonal", 1, False),
+            # n_lags = 3 (nu = 2): at n = 256 this F is so non-normal (||F|| = 11 at radius
+            # 0.95) that the rank test of the tall observability stack calls it unobservable
+            # and the default would be n + 1 = 257 lags (a 12 GiB design).
+            (256, 128, "diagonal", 1, False, 3),
         ]
     # Quick mode stays in this process (seconds, not the start-up of fresh interpreters).
     measure = _case if quick else _in_process
