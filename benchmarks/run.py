@@ -23,6 +23,7 @@ import bench_peers
 import bench_scale
 import bench_threeom
 import bench_tuning
+import floor_design
 import floor_threeom
 
 BENCHMARKS = {
@@ -34,6 +35,7 @@ BENCHMARKS = {
     "tuning": bench_tuning,
     "floor": bench_floor,
     "floor_threeom": floor_threeom,
+    "floor_design": floor_design,
 }
 
 
