@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike
 from ._arguments import check_filter_gain, closed_loop_matrix
 from ._filters import innovation_filter
 from ._innovations import chunk_length
-from ._linalg import FloatArray, SchurForm
+from ._linalg import FloatArray, SchurForm, power_stack, spectral_norms
 from ._model import LinearModel
 from ._stein import rhs_block_size
 from ._threads import blas_limited
@@ -188,18 +188,14 @@ class AutocovarianceMap:
         self.closed_loop = closed_loop_matrix(model, filter_gain)
         self.schur = SchurForm(self.closed_loop)
         n, p = model.n_states, model.n_outputs
-        # observability[j] = H Fbar^j, j = 0..n_lags-1
-        obs = np.empty((n_lags, p, n))
-        obs[0] = model.H
-        for j in range(1, n_lags):
-            obs[j] = obs[j - 1] @ self.closed_loop
+        obs = power_stack(model.H, self.closed_loop, n_lags)  # H Fbar^j, j = 0..n_lags-1
         self.observability = obs
         self.direct = obs[: max(n_lags - 1, 0)] @ self.predictor_gain  # H Fbar^(j-1) K_p
         U = self.schur.real.U
         self._left = obs.reshape(n_lags * p, n) @ U  # H Fbar^j U, all lags stacked
         self._right = U.T @ model.H.T
-        self._reach = float(_norm2(obs).sum() * _norm2(model.H[None])[0])
-        self._direct_reach = 1.0 + float(_norm2(self.direct).sum()) if n_lags > 1 else 1.0
+        self._reach = float(spectral_norms(obs).sum() * spectral_norms(model.H[None])[0])
+        self._direct_reach = 1.0 + float(spectral_norms(self.direct).sum()) if n_lags > 1 else 1.0
 
     def __call__(
         self, process: FloatArray, measurement: FloatArray
@@ -298,13 +294,6 @@ def _schur_sources(factor: FloatArray, theta: FloatArray) -> FloatArray:
     half = (theta.reshape(m * g, g) @ factor.T).reshape(m, g, n)  # theta_r B_u^T
     V = np.ascontiguousarray(half.transpose(2, 0, 1)).reshape(n * m, g) @ factor.T
     return np.ascontiguousarray(V.reshape(n, m, n).transpose(0, 2, 1))
-
-
-def _norm2(stack: FloatArray) -> FloatArray:
-    """Spectral norm of each matrix of a ``(k, a, b)`` stack (0 for empty matrices)."""
-    if stack.size == 0:
-        return np.zeros(stack.shape[0])
-    return np.asarray(np.linalg.norm(stack, ord=2, axis=(1, 2)))
 
 
 def theoretical_autocovariance(

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.signal
 
 from ._arguments import closed_loop_matrix
-from ._linalg import FloatArray, SchurForm, right_multiply, spectral_radius
+from ._linalg import FloatArray, SchurForm, power_stack, right_multiply, spectral_radius
 from ._model import LinearModel
 
 __all__ = [
@@ -102,11 +102,7 @@ class TransferFilter:
         #: x[k+1] = Fbar x[k] + gains w[k] and e[k] = direct w[k] - H x[k], w = (z, u).
         self.gains = gains = np.concatenate([Kp, model.B - Kp @ model.D], axis=1)
         self.direct = direct = np.concatenate([np.eye(p), -model.D], axis=1)
-        powers = np.empty((n, p, n))  # H Fbar^k, k = 0 .. n-1
-        if n:
-            powers[0] = model.H
-        for k in range(1, n):
-            powers[k] = powers[k - 1] @ Fbar
+        powers = power_stack(model.H, Fbar, n)  # H Fbar^k, k = 0 .. n-1
         markov = powers @ gains  # (n, p, p + m): H Fbar^(k-1) [K_p, B - K_p D], k = 1 .. n
         a = self.denominator
         numerators = np.empty((p, p + model.n_inputs, n + 1))
@@ -151,12 +147,7 @@ def _transfer_matches(transfer: TransferFilter, H: FloatArray) -> bool:
     rho = spectral_radius(Fbar)
     decay = np.log(1e-18) / np.log(rho) if 0.0 < rho < 1.0 else 0.0
     horizon = int(np.clip(np.ceil(decay), 4 * len(Fbar) + 4, 4096))
-    states = transfer.gains[None]  # Fbar^k gains for k < len(states), doubled to the horizon
-    power = Fbar
-    while len(states) < horizon:
-        states = np.concatenate([states, power @ states], axis=0)
-        power = power @ power
-    markov = H @ states[:horizon]
+    markov = power_stack(H, Fbar, horizon) @ transfer.gains  # H Fbar^k [K_p, B - K_p D]
     impulse = np.zeros(horizon + 1)
     impulse[0] = 1.0
     expected = np.concatenate([transfer.direct[None], -markov], axis=0)  # (horizon + 1, p, p + m)

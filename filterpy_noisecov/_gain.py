@@ -235,6 +235,8 @@ def _norm_at_most(matrix: FloatArray, threshold: float) -> bool:
     min(||A||_F, sqrt(||A||_1 ||A||_inf))``; a bound that clears the threshold by
     ``NORM_BOUND_MARGIN`` decides exactly as the SVD would.
     """
+    if matrix.shape == (1, 1):  # a scalar's norm is its size
+        return bool(abs(float(matrix[0, 0])) <= threshold)
     with np.errstate(all="ignore"):
         columns = np.sqrt(np.einsum("ij,ij->j", matrix, matrix))
         frobenius = float(np.sqrt(np.sum(columns * columns)))

@@ -28,10 +28,12 @@ __all__ = [
     "boundary_mask",
     "inverse_and_logdet",
     "min_eigenvalues",
+    "power_stack",
     "project_psd",
     "psd_factor",
     "right_multiply",
     "smallest_eigenvalues",
+    "spectral_norms",
     "spectral_radius",
     "symmetric_basis",
 ]
@@ -65,6 +67,33 @@ def right_multiply(series: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """
     flat = series.reshape(-1, series.shape[-1]) @ matrix
     return np.asarray(flat.reshape(*series.shape[:-1], matrix.shape[-1]))
+
+
+def power_stack(left: FloatArray, matrix: FloatArray, count: int) -> FloatArray:
+    """``left @ matrix^j`` for ``j = 0 .. count-1``, as a ``(count, *left.shape)`` stack.
+
+    By doubling (``log2(count)`` products of stacks), not one product per power.
+    """
+    stack = np.asarray(left, dtype=np.float64)[None]
+    power = np.asarray(matrix, dtype=np.float64)
+    while len(stack) < count:
+        with np.errstate(all="ignore"):  # a diverging power stays inf/NaN for the caller
+            stack = np.concatenate([stack, stack @ power], axis=0)
+            if len(stack) < count:
+                power = power @ power
+    return np.asarray(stack[:count])
+
+
+def spectral_norms(stack: FloatArray) -> FloatArray:
+    """Spectral norm of each matrix of a ``(k, a, b)`` stack (0 for empty matrices).
+
+    A row or a column is its Euclidean length (no SVD), the common case for one output.
+    """
+    if stack.size == 0:
+        return np.zeros(stack.shape[0])
+    if min(stack.shape[-2:]) == 1:
+        return np.asarray(np.sqrt(np.einsum("kab,kab->k", stack, stack)))
+    return np.asarray(np.linalg.norm(stack, ord=2, axis=(1, 2)))
 
 
 def spectral_radius(matrix: FloatArray) -> float:
