@@ -154,3 +154,18 @@ def test_a_float64_log_is_read_in_place_and_never_written():
     assert np.array_equal(z, z_before) and np.array_equal(u, u_before)
     view = as_time_series(z, "measurements", 1, channel_name="n_outputs")
     assert np.shares_memory(view, z) and not view.flags.writeable
+
+
+def test_standard_errors_of_a_large_batch_equal_those_of_each_run_alone():
+    """Many runs take Bartlett's formula through its bilinear form (one evaluation per pair
+    of basis matrices); each run alone evaluates it at its own autocovariances."""
+    model = LinearModel([[0.8, 0.3], [-0.2, 0.6]], [[1.0, 0.0], [0.5, 1.0]])
+    z = simulate(model, 0.3 * np.eye(2), 0.5 * np.eye(2), 2000, n_runs=60, rng=2)
+    L = steady_state_gain(model, np.eye(2), np.eye(2)).filter_gain
+    batch = estimate_cm(model, z, filter_gain=L, constraint="none")
+    for run in (0, 17, 59):
+        alone = estimate_cm(model, z[run], filter_gain=L, constraint="none")
+        assert np.allclose(batch.theta[run], alone.theta, rtol=1e-12, atol=0)
+        assert np.allclose(
+            batch.parameter_covariance[run], alone.parameter_covariance, rtol=1e-10, atol=0
+        )
