@@ -14,12 +14,14 @@ the constrained optimum, not a clipped unconstrained answer.
 
 Two faster exact paths come first: when the structures are diagonal (every
 parameter a diagonal entry) the cone reduces to bounds and bounded-variable
-least squares solves it; otherwise, up to 60 parameters, a log-barrier
-interior-point method (Newton steps along the central path, duality gap
-driven to 1e-13 of the data scale) does, whenever a strictly feasible start
-exists. ADMM handles larger problems (its steps are cheap but it converges
-only linearly; runs it leaves unconverged are retried with the barrier
-method) and problems without an interior (fixed entries making Q singular).
+least squares solves it; otherwise a log-barrier interior-point method (Newton
+steps along the central path, duality gap driven to 1e-13 of the data scale)
+does, whenever a strictly feasible start exists: all runs at once, in the
+reduced form of :mod:`filterpy_noisecov._psd_ipm` (``A^T A`` formed once, so a
+Newton step costs ``O(k^2)`` plus one ``k x k`` Cholesky, whatever the number of
+rows). ADMM handles problems without an interior (fixed entries making Q
+singular) and the rare runs the batched method leaves unconverged (retried one
+by one with the barrier method first).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import scipy.optimize
 
 from ._linalg import FloatArray, min_eigenvalues, project_psd
 from ._model import CovarianceStructure, ResolvedStructure
+from ._psd_ipm import barrier_solve, cone_blocks
 
 __all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "onto_cone", "psd_constrained_lstsq"]
 
@@ -45,8 +48,11 @@ class ConstrainedSolution(NamedTuple):
     iterations: int
 
 
-#: Above this many parameters the barrier method's Newton steps cost more than ADMM.
+#: Kept for callers of the old interface: the batched barrier method now serves every size
+#: (its Newton steps cost O(k^2) plus one k x k Cholesky, not O(rows k^2)).
 BARRIER_MAX_PARAMETERS = 60
+#: Runs are solved in chunks of at most this many Newton-matrix entries (memory, not speed).
+CHUNK_ENTRIES = 4_000_000
 
 
 def _bounds(structure: ResolvedStructure) -> FloatArray | None:
@@ -69,6 +75,7 @@ def _bounds(structure: ResolvedStructure) -> FloatArray | None:
 
 
 _Parts = tuple[tuple[CovarianceStructure, slice], ...]
+BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
 
 
 def _parts(structure: ResolvedStructure) -> _Parts:
@@ -262,7 +269,7 @@ def psd_constrained_lstsq(
     max_iter : int
         Iteration limit; runs that hit it are flagged, not hidden.
     """
-    n_runs, k = theta_start.shape
+    n_runs = theta_start.shape[0]
     lower = _bounds(structure)
     if lower is not None:
         # Diagonal structures: the cone constraint is a box; bounded least squares is exact.
@@ -272,17 +279,29 @@ def psd_constrained_lstsq(
                 design, rhs[r], bounds=(lower, np.inf), method="bvls", tol=1e-14
             ).x
         return ConstrainedSolution(theta, np.ones(n_runs, dtype=bool), 0)
-    if k <= BARRIER_MAX_PARAMETERS:
-        return _barrier_runs(design, rhs, structure, theta_start, rtol, max_iter)
-    solution = _admm(design, rhs, structure, theta_start, rtol, max_iter)
-    if not np.all(solution.converged):
-        theta, converged = solution.theta.copy(), solution.converged.copy()
-        for run in np.nonzero(~converged)[0]:  # slow but sure for the runs ADMM left behind
-            retry = _barrier_solve(design, rhs[run], structure, theta_start[run])
-            if retry is not None:
-                theta[run], converged[run] = retry, True
-        return ConstrainedSolution(theta, converged, solution.iterations)
-    return solution
+    return _barrier_runs(design, rhs, structure, theta_start, rtol, max_iter)
+
+
+def _strict_starts(parts: _Parts, theta_start: FloatArray) -> tuple[FloatArray, BoolArray]:
+    """Strictly feasible starts of every run (see :func:`_interior`), and which runs have one.
+
+    The first guess of :func:`_interior` (the PSD projection lifted by ``1e-3`` of its level)
+    for all runs at once; the runs where it leaves the cone (fixed entries) one by one.
+    """
+    near = theta_start.copy()
+    inside = np.ones(len(near), dtype=bool)
+    for s, sl in parts:
+        M = project_psd(s.matrix(theta_start[:, sl]))
+        level = np.maximum(np.trace(M, axis1=1, axis2=2) / s.size, s.size * np.abs(s.offset).max())
+        near[:, sl] = s.parameters(
+            M + 1e-3 * np.maximum(level, 1e-12)[:, None, None] * np.eye(s.size)
+        )
+        inside &= min_eigenvalues(s.matrix(near[:, sl])) > 0
+    for run in np.nonzero(~inside)[0]:
+        start = _interior(parts, theta_start[run])
+        if start is not None:
+            near[run], inside[run] = start, True
+    return near, inside
 
 
 def _barrier_runs(
@@ -293,18 +312,29 @@ def _barrier_runs(
     rtol: float,
     max_iter: int,
 ) -> ConstrainedSolution:
-    """Every run by the barrier method; ADMM (pulled onto the cone) for the runs without a
-    strictly feasible start."""
-    n_runs = theta_start.shape[0]
-    theta, converged = theta_start.copy(), np.ones(n_runs, dtype=bool)
-    missing = []
-    for run in range(n_runs):
-        answer = _barrier_solve(design, rhs[run], structure, theta_start[run])
-        if answer is None:
-            missing.append(run)
-        else:
-            theta[run] = answer
-    if not missing:
+    """Every run by the batched barrier method; ADMM (pulled onto the cone) for the runs
+    without a strictly feasible start, the one-run barrier method first for the runs the
+    batch left unconverged."""
+    n_runs, k = theta_start.shape
+    parts = _parts(structure)
+    scale = np.linalg.norm(design, axis=0)
+    scaled = design / scale
+    gram = scaled.T @ scaled
+    blocks = cone_blocks(tuple((s.basis, s.offset, sl) for s, sl in parts), scale)
+    start, feasible = _strict_starts(parts, theta_start)
+    theta, converged = theta_start.copy(), np.zeros(n_runs, dtype=bool)
+    runs = np.nonzero(feasible)[0]
+    chunk = max(1, CHUNK_ENTRIES // (k * k))
+    for first in range(0, len(runs), chunk):
+        part = runs[first : first + chunk]
+        sol = barrier_solve(scaled, gram, rhs[part], blocks, start[part] * scale)
+        theta[part], converged[part] = sol.phi / scale, sol.converged
+    for run in np.nonzero(feasible & ~converged)[0]:  # slow but sure, one run at a time
+        retry = _barrier_solve(design, rhs[run], structure, theta_start[run])
+        if retry is not None:
+            theta[run], converged[run] = retry, True
+    missing = np.nonzero(~converged)[0]
+    if not missing.size:
         return ConstrainedSolution(theta, converged, 0)
     sub = _admm(design, rhs[missing], structure, theta_start[missing], rtol, max_iter)
     theta[missing] = sub.theta
