@@ -30,7 +30,7 @@ import scipy.linalg
 
 from ._linalg import FloatArray, inverse_and_logdet
 
-__all__ = ["BarrierResult", "ConeBlock", "barrier_solve", "cone_blocks"]
+__all__ = ["BarrierResult", "ConeBlock", "barrier_solve", "cone_blocks", "unit_pairs"]
 
 IntArray = np.ndarray[Any, np.dtype[np.intp]]
 BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
@@ -58,6 +58,26 @@ class ConeBlock:
     @property
     def size(self) -> int:
         return int(self.offset.shape[0])
+
+    @property
+    def diagonal(self) -> bool:
+        """Every basis matrix and the offset diagonal: the cone is ``diag(M) >= 0``."""
+        offset_diagonal = not np.any(self.offset - np.diag(np.diag(self.offset)))
+        return self.rows is not None and bool(np.all(self.rows == self.cols)) and offset_diagonal
+
+    def inverse_logdet(
+        self, M: FloatArray, inverse: bool
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """``M^-1`` (if asked), ``log det M`` and whether ``M > 0`` (see
+        :func:`_inverse_logdet`); the diagonal of a diagonal block alone."""
+        if not self.diagonal:
+            return _inverse_logdet(M, inverse)
+        d = np.diagonal(M, axis1=1, axis2=2)
+        inside = np.all(d > 0, axis=1)
+        positive = np.where(inside[:, None], d, 1.0)
+        W = np.zeros_like(M)
+        W[:, np.arange(self.size), np.arange(self.size)] = 1.0 / positive
+        return W, np.sum(np.log(positive), axis=1), inside
 
     def apply(self, phi: FloatArray) -> FloatArray:
         """``M(phi)`` for ``phi`` of shape ``(n, k)`` (the block's slice is taken here)."""
@@ -94,7 +114,7 @@ class ConeBlock:
         return np.asarray(H * (2.0 * w[:, None] * w[None, :]))
 
 
-def _unit_pairs(basis: FloatArray) -> tuple[IntArray, IntArray] | None:
+def unit_pairs(basis: FloatArray) -> tuple[IntArray, IntArray] | None:
     """Row and column of each basis matrix when each is one symmetric unit pair, else None."""
     rows, cols = [], []
     for E in basis:
@@ -116,7 +136,7 @@ def cone_blocks(
     blocks = []
     for basis, offset, sl in parts:
         inv_scale = 1.0 / scale[sl]
-        pairs = _unit_pairs(basis)
+        pairs = unit_pairs(basis)
         rows, cols = (None, None) if pairs is None else pairs
         scaled = basis * inv_scale[:, None, None]
         blocks.append(ConeBlock(scaled, np.asarray(offset), sl, rows, cols, inv_scale))
@@ -212,7 +232,7 @@ class _Problem(NamedTuple):
         r = phi @ self.A.T - self.rhs[runs]
         value = 0.5 * np.sum(r * r, axis=1)
         for blk in self.blocks:
-            _, logdet, inside = _inverse_logdet(blk.apply(phi), inverse=False)
+            _, logdet, inside = blk.inverse_logdet(blk.apply(phi), inverse=False)
             value = np.where(inside, value - mu * logdet, np.inf)
         return np.asarray(value)
 
@@ -223,7 +243,7 @@ class _Problem(NamedTuple):
         grad = (phi @ self.A.T - self.rhs[runs]) @ self.A
         K = np.repeat(self.G[None], len(runs), axis=0)
         for blk in self.blocks:
-            W, _, inside = _inverse_logdet(blk.apply(phi), inverse=True)
+            W, _, inside = blk.inverse_logdet(blk.apply(phi), inverse=True)
             W = np.where(inside[:, None, None], W, np.nan)
             grad[:, blk.sl] -= mu[:, None] * blk.adjoint(W)
             K[:, blk.sl, blk.sl] += mu[:, None, None] * blk.schur(W)

@@ -35,7 +35,7 @@ import scipy.optimize
 
 from ._linalg import FloatArray, min_eigenvalues, project_psd
 from ._model import CovarianceStructure, ResolvedStructure
-from ._psd_ipm import barrier_solve, cone_blocks
+from ._psd_ipm import barrier_solve, cone_blocks, unit_pairs
 
 __all__ = ["BARRIER_MAX_PARAMETERS", "ConstrainedSolution", "onto_cone", "psd_constrained_lstsq"]
 
@@ -302,6 +302,17 @@ def _strict_starts(parts: _Parts, theta_start: FloatArray) -> tuple[FloatArray, 
         if start is not None:
             near[run], inside[run] = start, True
     return near, inside
+
+
+def _coordinates(structure: CovarianceStructure, matrices: FloatArray) -> FloatArray:
+    """:meth:`CovarianceStructure.parameters` of a stack of symmetric matrices; the entries
+    themselves for bases of unit entries (the least squares over ``k x m^2`` would cost
+    more than the whole solve at ``m = 64``)."""
+    pairs = unit_pairs(structure.basis)
+    if pairs is None:
+        return structure.parameters(matrices)
+    rows, cols = pairs
+    return np.asarray(matrices[:, rows, cols] - structure.offset[rows, cols])
 
 
 def _barrier_runs(
