@@ -155,7 +155,7 @@ def _factor(K: FloatArray) -> tuple[Callable[[FloatArray], FloatArray], BoolArra
             K = np.where(ok[:, None, None], K, np.eye(K.shape[1]))
             chol = np.linalg.cholesky(K)
         del chol  # only the test of definiteness: one stacked LU solve is faster here
-        return lambda r: np.asarray(np.linalg.solve(K, r[:, :, None])[:, :, 0]), ok
+        return lambda r: _stacked_solve(K, r), ok
     factors = []
     with _serial_blas():
         for run, k in enumerate(K):
@@ -167,6 +167,21 @@ def _factor(K: FloatArray) -> tuple[Callable[[FloatArray], FloatArray], BoolArra
     return lambda r: np.stack(
         [scipy.linalg.cho_solve(f, x, check_finite=False) for f, x in zip(factors, r, strict=True)]
     ), ok
+
+
+def _stacked_solve(K: FloatArray, r: FloatArray) -> FloatArray:
+    """``K^-1 r`` run by run; a system that is singular in floating point (entries near the
+    ends of float64 at tiny ``mu``) gives a zero step, which stops that run's Newton loop."""
+    try:
+        return np.asarray(np.linalg.solve(K, r[:, :, None])[:, :, 0])
+    except np.linalg.LinAlgError:
+        out = np.zeros_like(r)
+        for run, (k, x) in enumerate(zip(K, r, strict=True)):
+            try:
+                out[run] = np.linalg.solve(k, x)
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
 
 @contextmanager
@@ -247,10 +262,12 @@ class _Problem(NamedTuple):
             W = np.where(inside[:, None, None], W, np.nan)
             grad[:, blk.sl] -= mu[:, None] * blk.adjoint(W)
             K[:, blk.sl, blk.sl] += mu[:, None, None] * blk.schur(W)
-        finite = np.all(np.isfinite(K), axis=(1, 2))
+        finite = np.all(np.isfinite(K), axis=(1, 2)) & np.all(np.isfinite(grad), axis=1)
         solve, ok = _factor(np.where(finite[:, None, None], K, np.eye(K.shape[1])))
         step = -solve(np.where(finite[:, None], grad, 0.0))
-        return step, np.einsum("ri,ri->r", -grad, step), ok & finite
+        ok &= finite & np.all(np.isfinite(step), axis=1)
+        step = np.where(ok[:, None], step, 0.0)
+        return step, np.einsum("ri,ri->r", -np.where(ok[:, None], grad, 0.0), step), ok
 
 
 def _newton(
