@@ -24,6 +24,7 @@ import bench_scale
 import bench_threeom
 import bench_tuning
 import floor_design
+import floor_psd
 import floor_threeom
 
 BENCHMARKS = {
@@ -36,6 +37,7 @@ BENCHMARKS = {
     "floor": bench_floor,
     "floor_threeom": floor_threeom,
     "floor_design": floor_design,
+    "floor_psd": floor_psd,
 }
 
 
