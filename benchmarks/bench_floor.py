@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import tempfile
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -233,29 +234,36 @@ def small_problems(n_runs: int, repeats: int) -> dict[str, Any]:
     return rows
 
 
-def _pool_task(args: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> float:
-    F, H, L, z = args
+def _pool_task(args: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> float:
+    """One fleet member: read its log from disk, estimate."""
+    F, H, L, path = args
     with quiet():
-        est = estimate_cm(LinearModel(F, H), z, filter_gain=L, structure=DIAGONAL)
+        est = estimate_cm(LinearModel(F, H), np.load(path), filter_gain=L, structure=DIAGONAL)
     return float(est.theta[0])
 
 
 def process_pool(n_logs: int, n_samples: int) -> dict[str, Any]:
-    """Throughput of a pool of one worker per core against a serial loop over the same logs."""
+    """Throughput of a pool of one worker per core against a serial loop over the same logs
+    (a fleet: each log read from its own file, as a worker would)."""
     model, Q, R = long_log_model()
     L = steady_state_gain(model, np.eye(4), np.eye(2)).filter_gain
     logs = simulate(model, Q, R, n_samples, n_runs=n_logs, rng=5)
-    tasks = [(model.F, model.H, L, np.ascontiguousarray(z)) for z in logs]
     cores = os.cpu_count() or 1
-    t0 = time.perf_counter()
-    serial = [_pool_task(t) for t in tasks]
-    t_serial = time.perf_counter() - t0
-    with multiprocessing.get_context("spawn").Pool(cores) as pool:
-        pool.map(_pool_task, tasks[:cores])  # start-up and imports, not timed
+    with tempfile.TemporaryDirectory() as folder:
+        tasks = []
+        for k, z in enumerate(logs):
+            path = os.path.join(folder, f"log{k}.npy")
+            np.save(path, z)
+            tasks.append((model.F, model.H, L, path))
         t0 = time.perf_counter()
-        pooled = pool.map(_pool_task, tasks, chunksize=1)
-        t_pool = time.perf_counter() - t0
-    assert np.allclose(serial, pooled, rtol=0, atol=0), "pool results differ from serial ones"
+        serial = [_pool_task(t) for t in tasks]
+        t_serial = time.perf_counter() - t0
+        with multiprocessing.get_context("spawn").Pool(cores) as pool:
+            pool.map(_pool_task, tasks[:cores])  # start-up and imports, not timed
+            t0 = time.perf_counter()
+            pooled = pool.map(_pool_task, tasks)
+            t_pool = time.perf_counter() - t0
+    assert serial == pooled, "pool results differ from serial ones"
     speedup = t_serial / t_pool
     return {
         "n_logs": n_logs,
@@ -273,7 +281,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     return {
         "long_log": long_log(10**5 if quick else 10**6, repeats),
         "small": small_problems(500 if quick else 10**4, repeats),
-        "pool": process_pool(20 if quick else 100, 2000 if quick else 20_000),
+        "pool": process_pool(20 if quick else 100, 2000 if quick else 50_000),
     }
 
 

@@ -96,7 +96,7 @@ class TransferFilter:
         Kp = model.F @ filter_gain
         Fbar = closed_loop_matrix(model, filter_gain)
         self.n_outputs = p
-        self.width = p + 2  # the output plus two lfilter results
+        self.width = p  # the innovations; each lfilter result is one output's worth
         self.closed_loop = Fbar
         self.denominator = np.real(np.poly(Fbar)) if n else np.ones(1)
         #: x[k+1] = Fbar x[k] + gains w[k] and e[k] = direct w[k] - H x[k], w = (z, u).
@@ -123,11 +123,11 @@ class TransferFilter:
         p = self.n_outputs
         lead = z.shape[:-2]
         state = np.broadcast_to(state, (*lead, *state.shape[-2:]))
-        e = np.empty(z.shape)
         carried = np.zeros(state.shape)
         zero = np.zeros((*lead, state.shape[-1]))
+        outputs: list[FloatArray] = []
         for i in range(p):
-            total = None
+            total: FloatArray | None = None
             for j in range(self.numerators.shape[1]):
                 signal = z[..., j] if j < p else u[..., j - p]
                 zi = state[..., i, :] if j == 0 else zero
@@ -136,8 +136,9 @@ class TransferFilter:
                 )
                 carried[..., i, :] += zf
                 total = out if total is None else np.add(total, out, out=total)
-            e[..., i] = total
-        return e, carried
+            outputs.append(np.asarray(total))
+        e = outputs[0][..., None] if p == 1 else np.stack(outputs, axis=-1)  # (..., N, p)
+        return np.asarray(e), carried
 
 
 def _transfer_matches(transfer: TransferFilter, H: FloatArray) -> bool:

@@ -105,6 +105,8 @@ def spectral_radius(matrix: FloatArray) -> float:
 
 def project_psd(matrices: FloatArray) -> FloatArray:
     """Nearest (Frobenius) PSD matrix of each symmetric matrix in a stack."""
+    if matrices.shape[-1] == 1:  # a variance: its positive part (what eigh gives, exactly)
+        return np.asarray(np.maximum(matrices, 0.0), dtype=np.float64)
     sym = 0.5 * (matrices + np.swapaxes(matrices, -1, -2))
     eigval, eigvec = np.linalg.eigh(sym)
     clipped = (eigvec * np.maximum(eigval, 0.0)[..., None, :]) @ np.swapaxes(eigvec, -1, -2)

@@ -293,10 +293,16 @@ MIN_RMS, MAX_RMS = 1e-150, 1e150
 
 
 def root_mean_square(z: FloatArray) -> float:
-    """RMS of every entry, scaled by the largest so squares cannot overflow, in time blocks
-    (no ``(N, p)`` temporary for a long log). Non-finite data give a non-finite value."""
+    """RMS of every entry: one pass when the squares stay inside float64, else scaled by the
+    largest entry, in time blocks (no ``(N, p)`` temporary for a long log). Non-finite data
+    give a non-finite value."""
     if z.size == 0:
         return 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        axes = "abcdefghijklmnop"[: z.ndim]
+        squares = float(np.einsum(f"{axes},{axes}->", z, z))  # one pass, no temporary
+    if np.isfinite(squares) and squares > 1e-200:  # no overflow, and underflow cannot matter
+        return float(np.sqrt(squares / z.size))
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
     blocks = _time_blocks(lead)
     with np.errstate(over="ignore", invalid="ignore"):
