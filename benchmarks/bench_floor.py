@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 import scipy.signal
-from bench_cm import best_time
 from threadpoolctl import threadpool_limits
 
 from filterpy_noisecov import (
@@ -62,7 +61,7 @@ def every_core_busy() -> Iterator[None]:
     spinners = [ctx.Process(target=_spin, daemon=True) for _ in range(os.cpu_count() or 1)]
     for s in spinners:
         s.start()
-    time.sleep(0.5)  # let them reach the loop
+    time.sleep(2.0)  # let them start up (imports) and reach the loop
     try:
         yield
     finally:
@@ -146,14 +145,15 @@ def long_log(n_samples: int, repeats: int) -> dict[str, Any]:
 
     agree = _relative_difference(package().theta, reference().theta)
     rows: dict[str, Any] = {"n_samples": n_samples, "max_relative_difference": agree}
+
+    def package_one_thread() -> Any:
+        with threadpool_limits(1):
+            return package()
+
+    calls = (package, package_one_thread, reference, floor, filter_pass)
     for label, busy in (("idle", False), ("busy", True)):
         with every_core_busy() if busy else _nothing():
-            t_pkg, _ = best_time(package, repeats)
-            with threadpool_limits(1):
-                t_one, _ = best_time(package, repeats)
-            t_ref, _ = best_time(reference, repeats)
-            t_floor, _ = best_time(floor, repeats)
-            t_pass, _ = best_time(filter_pass, repeats)
+            t_pkg, t_one, t_ref, t_floor, t_pass = best_interleaved(calls, repeats)
         rows[label] = {
             "package_seconds": t_pkg,
             "package_one_blas_thread_seconds": t_one,
@@ -165,6 +165,18 @@ def long_log(n_samples: int, repeats: int) -> dict[str, Any]:
             "vs_floor": t_pkg / t_floor,
         }
     return rows
+
+
+def best_interleaved(calls: tuple[Callable[[], Any], ...], repeats: int) -> list[float]:
+    """Best wall time of each call over ``repeats`` rounds that run every call once, so
+    that a change in the machine's load during the row affects all of them alike."""
+    best = [float("inf")] * len(calls)
+    for _ in range(repeats):
+        for k, call in enumerate(calls):
+            t0 = time.perf_counter()
+            call()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
 
 
 @contextmanager
@@ -224,8 +236,7 @@ def small_problems(n_runs: int, repeats: int) -> dict[str, Any]:
             ) -> Any:
                 return solve(reference_autocovariance(z, b, a, *cut))  # from x0 = 0
 
-            t_pkg, _ = best_time(package, repeats)
-            t_ref, _ = best_time(reference, repeats)
+            t_pkg, t_ref = best_interleaved((package, reference), repeats)
             rows[f"{name}, K = {gain}"] = {
                 "package_seconds": t_pkg,
                 "reference_seconds": t_ref,
