@@ -70,11 +70,34 @@ def _old_design(mapping: AutocovarianceMap, process: np.ndarray, measurement: np
     return np.einsum("jan,knb->kjab", mapping.observability, P @ model.H.T)
 
 
+def _reset_peak_rss() -> None:
+    """Linux keeps a forked process's peak RSS from its parent: start this case's count
+    afresh (``/proc/self/clear_refs``, value 5), where the kernel allows it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as handle:
+            handle.write("5")
+    except OSError:
+        pass
+
+
+def _peak_rss_mib() -> float:
+    """Peak resident set size of this process since the last reset (VmHWM), in MiB."""
+    try:
+        with open("/proc/self/status") as handle:
+            for line in handle:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _case(
     n: int, p: int, r_structure: str, threads: int | None, old: bool, n_lags: int | None = None
 ) -> dict[str, Any]:
     """One case, in its own process."""
     warnings.simplefilter("ignore")
+    _reset_peak_rss()
     model, Q, R = _model(n, p, n)
     rho = spectral_radius(model.F)
     if rho >= 0.99:  # build_stable_matrix's radius drifts at n = 256: rescale to 0.95
@@ -115,7 +138,7 @@ def _case(
         "cpu_seconds": cpu_seconds,
         "load_average": os.getloadavg()[0],
         "peak_mib": traced,
-        "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_mib": _peak_rss_mib(),
         "design_seconds": design_seconds,
         "factor_seconds": factor_seconds,
         "solve_share": factor_seconds / seconds,
