@@ -19,8 +19,10 @@ from hypothesis import HealthCheck, settings
 
 _COMMON = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow], "print_blob": True}
 settings.register_profile("default", derandomize=True, database=None, max_examples=40, **_COMMON)
-settings.register_profile("random", max_examples=40, **_COMMON)
-settings.register_profile("thorough", max_examples=2000, **_COMMON)
+# "default" replaces Hypothesis's own default, which every other profile inherits from:
+# the exploring profiles must switch derandomize off themselves, or a seed changes nothing.
+settings.register_profile("random", derandomize=False, max_examples=40, **_COMMON)
+settings.register_profile("thorough", derandomize=False, max_examples=2000, **_COMMON)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 

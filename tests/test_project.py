@@ -52,6 +52,15 @@ def test_the_default_hypothesis_profile_is_deterministic():
     assert default.derandomize and default.database is None
 
 
+def test_the_exploring_profiles_are_random():
+    """``--hypothesis-seed=N`` loads the random profile: it must really draw from the seed
+    (the default profile it inherits from is derandomized)."""
+    from hypothesis import settings
+
+    for name in ("random", "thorough"):
+        assert settings.get_profile(name).derandomize is False
+
+
 def test_cli_help_lists_demo(capsys):
     with pytest.raises(SystemExit) as excinfo:
         main(["--help"])
