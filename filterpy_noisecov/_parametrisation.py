@@ -13,13 +13,17 @@ one matrix of a scaled ``Q = c Q0``), the coefficients are ``exp(theta)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from ._linalg import FloatArray
 from ._model import CovarianceStructure
+from ._result import BoolArray
 from .exceptions import CovarianceError, ModelError
+
+#: Integer positions (row, column) of matrix entries.
+IndexArray = np.ndarray[Any, np.dtype[np.intp]]
 
 __all__ = ["START_FLOOR", "MatrixParametrisation", "Parametrisation"]
 
@@ -89,15 +93,26 @@ class MatrixParametrisation:
 
     def evaluate(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``M(theta)`` and its Jacobian ``dM/dtheta`` for ``theta`` of shape ``(..., k)``."""
+        return self.evaluate_with(theta, *self.facts())
+
+    def facts(self) -> tuple[BoolArray, IndexArray]:
+        """Which coordinates are logs, and where each Cholesky entry sits (full log
+        structures; empty otherwise): what :meth:`evaluate_with` needs, to compute once."""
+        full = self.kind == "log" and self.structure.kind == "full"
+        index = self._lower_index() if full else np.zeros((0, 2), dtype=np.intp)
+        return np.asarray(self._is_diag(), dtype=bool), index
+
+    def evaluate_with(
+        self, theta: FloatArray, diag: BoolArray, index: IndexArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`evaluate` with :meth:`facts` given (recursions call it at every step)."""
         s = self.structure
         basis = s.basis
         if self.kind == "linear":
             M = s.matrix(theta)
             return M, np.broadcast_to(basis, (*theta.shape[:-1], *basis.shape))
-        diag = self._is_diag()
         if s.kind == "full":
             size = s.size
-            index = self._lower_index()
             L = np.zeros((*theta.shape[:-1], size, size))
             values = np.where(diag, np.exp(0.5 * theta), theta)
             L[..., index[:, 0], index[:, 1]] = values

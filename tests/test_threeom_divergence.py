@@ -14,6 +14,8 @@ from filterpy_noisecov.estimators import threeom
 from filterpy_noisecov.estimators._registry import Data, make_options
 from filterpy_noisecov.examples import seed_example
 
+from .helpers import far_off_logs
+
 WALK = LinearModel([[1.0]], [[1.0]])
 FAR_START = {"Q0": 1600.0, "R0": 14400.0, "P0": 1e4, "x0": [5.0]}
 RUN_FIELDS = (
@@ -27,17 +29,6 @@ RUN_FIELDS = (
     "innovation_covariance",
     "diverged_at",
 )
-
-
-def _far_off(n_runs=24, n_far=3, rng=3):
-    """Nile-like logs shifted to start at 5, the last ``n_far`` left near 1000: runs 21, 22
-    and 23 diverge at samples 45, 19 and 17 (the others do not)."""
-    r = np.random.default_rng(rng)
-    level = 1000.0 + np.cumsum(r.standard_normal((n_runs, 100)) * 40.0, axis=1)
-    z = (level + r.standard_normal((n_runs, 100)) * 120.0)[..., None]
-    shifted = z - z[:, :1] + 5.0
-    shifted[n_runs - n_far :] = z[n_runs - n_far :]
-    return shifted
 
 
 def _quiet(model, z, **kwargs):
@@ -96,7 +87,7 @@ def test_safeguard_leaves_a_non_finite_run_to_the_divergence_test():
 @pytest.mark.parametrize("rows", [slice(None), [0, 1, 2, 23]])  # run arrays, lockstep floats
 def test_diverged_runs_stay_at_their_values_from_before_the_divergence(monkeypatch, fast, rows):
     monkeypatch.setattr(threeom, "FAST_PATHS", fast)
-    z = _far_off()[rows]
+    z = far_off_logs()[rows]
     est = _quiet(WALK, z, return_trajectory=True, **FAR_START)
     bad = est.diverged
     assert bad[-1] and not bad.all() and 0 < est.diverged_at[-1] < 20
@@ -118,7 +109,7 @@ def test_diverged_runs_stay_at_their_values_from_before_the_divergence(monkeypat
 def test_one_diverged_run_stays_at_its_values_from_before_the_divergence(monkeypatch, fast):
     """A single log raises DivergenceError; its recursion (the one-run float loop of the
     scalar path, or the kernels) still stops at the last good state."""
-    z = _far_off()[-1:]
+    z = far_off_logs()[-1:]
     start = {name: value for name, value in FAR_START.items() if name != "x0"}
     options = make_options("threeom", start)
     batch = threeom._measurement_batch(WALK, z)

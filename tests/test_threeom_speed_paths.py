@@ -24,6 +24,8 @@ from filterpy_noisecov.estimators import _threeom_kernels as kernels
 from filterpy_noisecov.estimators import _threeom_scalar as scalar
 from filterpy_noisecov.estimators import threeom
 
+from .helpers import far_off_logs
+
 FIELDS = (
     "Q",
     "R",
@@ -86,17 +88,6 @@ def _seed_runs(n_runs, n_samples=300, rng=1):
     return simulate(SEED, 0.5, 1.0, n_samples, x0=[20.0], P0=[[0.1]], n_runs=n_runs, rng=rng)
 
 
-def _far_off(n_runs, n_far, rng=3):
-    """Nile-like logs shifted to start at 5, the last ``n_far`` left near 1000 (far
-    outside the prior): with rng=3 and 24 runs three of them diverge, at samples 17 to 45."""
-    r = np.random.default_rng(rng)
-    level = 1000.0 + np.cumsum(r.standard_normal((n_runs, 100)) * 40.0, axis=1)
-    z = (level + r.standard_normal((n_runs, 100)) * 120.0)[..., None]
-    shifted = z - z[:, :1] + 5.0
-    shifted[n_runs - n_far :] = z[n_runs - n_far :]
-    return shifted
-
-
 SEED_START = {"Q0": 1.0, "R0": 0.5, "x0": [20.0], "P0": 1.0}
 
 
@@ -142,7 +133,7 @@ def test_scalar_model_with_inputs(monkeypatch, n_runs):
 def test_diverged_runs_match_the_kernels(monkeypatch, n_runs):
     """Runs far outside the prior run away or lose definiteness; flags, sample, reason,
     rolled-back state and log-likelihood agree, and a single log raises the same error."""
-    z = _far_off(24, 4)
+    z = far_off_logs(24, 4)
     z = z[-1] if n_runs is None else z[-n_runs:]
     start = {"Q0": 1600.0, "R0": 14400.0, "P0": 1e4, "x0": [5.0], "return_trajectory": True}
     est = _same(WALK, z, monkeypatch, **start)
@@ -194,7 +185,7 @@ def test_general_model_divergence_and_linear_coordinates(monkeypatch):
 
 def test_the_three_scalar_drivers_agree(monkeypatch):
     """Run arrays, lockstep floats and the one-run loop give one answer per run."""
-    z = _far_off(24, 4)
+    z = far_off_logs(24, 4)
     start = {"Q0": 1600.0, "R0": 14400.0, "P0": 1e4, "x0": [5.0]}
     by_arrays = _run(WALK, z, start)[0]
     monkeypatch.setattr(scalar, "FEW_RUNS", 100)

@@ -76,9 +76,7 @@ class Evaluator:
     @classmethod
     def of(cls, param: MatrixParametrisation) -> Evaluator:
         """The cached evaluator of one parametrisation."""
-        full = param.kind == "log" and param.structure.kind == "full"
-        index = param._lower_index() if full else np.zeros((0, 2), dtype=np.intp)
-        return cls(param, np.asarray(param._is_diag(), dtype=bool), index)
+        return cls(param, *param.facts())
 
     @property
     def n_parameters(self) -> int:
@@ -86,26 +84,8 @@ class Evaluator:
         return self.param.n_parameters
 
     def evaluate(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """``M(theta)`` and ``dM/dtheta``, the same arithmetic as the parametrisation's."""
-        s, diag, index = self.param.structure, self.diag, self.index
-        basis = s.basis
-        if self.param.kind == "linear":
-            return s.matrix(theta), np.broadcast_to(basis, (*theta.shape[:-1], *basis.shape))
-        if s.kind == "full":
-            size = s.size
-            L = np.zeros((*theta.shape[:-1], size, size))
-            values = np.where(diag, np.exp(0.5 * theta), theta)
-            L[..., index[:, 0], index[:, 1]] = values
-            M = L @ np.swapaxes(L, -1, -2)
-            E = np.zeros((*theta.shape, size, size))
-            k_idx = np.arange(theta.shape[-1])
-            E[..., k_idx, index[:, 0], index[:, 1]] = np.where(diag, 0.5 * values, 1.0)
-            LE = E @ np.swapaxes(L, -1, -2)[..., None, :, :]
-            return M, LE + np.swapaxes(LE, -1, -2)
-        coef = np.where(diag, np.exp(theta), theta)
-        M = s.offset + np.tensordot(coef, basis, axes=(-1, 0))
-        scale = np.where(diag, coef, 1.0)
-        return M, scale[..., None, None] * basis
+        """``M(theta)`` and ``dM/dtheta`` (the parametrisation's, with the facts cached)."""
+        return self.param.evaluate_with(theta, self.diag, self.index)
 
 
 class Facts(NamedTuple):
