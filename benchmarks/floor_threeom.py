@@ -13,12 +13,12 @@ f.main()"`` (``f.main(quick=True)`` for a few seconds).
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from bench_cm import best_time
 from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
 
 from filterpy_noisecov import DivergenceWarning, ShortLogWarning, estimate_threeom, simulate
@@ -31,12 +31,7 @@ Q0, R0, P0 = 1.0, 0.5, 1.0  # the 3-OM(1, 0.5) start of the paper, P0 as in the 
 
 def best_of(k: int, function: Callable[[], Any]) -> float:
     """The shortest of ``k`` timings of ``function()`` in seconds."""
-    best = math.inf
-    for _ in range(k):
-        start = time.perf_counter()
-        function()
-        best = min(best, time.perf_counter() - start)
-    return best
+    return best_time(function, k)[0]
 
 
 def kalman_numpy(z: np.ndarray, F: float, H: float, Q: float, R: float, x0: float) -> np.ndarray:
