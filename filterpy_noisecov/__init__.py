@@ -17,6 +17,7 @@ from ._model import CovarianceStructure, LinearModel, NoiseStructure
 from ._result import (
     CMEstimate,
     IdentifiabilityReport,
+    MLEEstimate,
     NoiseCovEstimate,
     ThreeOMEstimate,
     Trajectory,
@@ -32,6 +33,7 @@ from .estimators.cm import (
     estimate_cm,
     estimate_cm_from_autocovariance,
 )
+from .estimators.mle import estimate_mle, likelihood_ratio_test, log_likelihood
 from .estimators.threeom import estimate_threeom
 from .exceptions import *  # noqa: F403 - the exception classes, listed once there
 
@@ -43,6 +45,7 @@ __all__ = [
     "CovarianceStructure",
     "IdentifiabilityReport",
     "LinearModel",
+    "MLEEstimate",
     "NoiseCovEstimate",
     "NoiseStructure",
     "StateSpaceEstimate",
@@ -60,9 +63,12 @@ __all__ = [
     "estimate",
     "estimate_cm",
     "estimate_cm_from_autocovariance",
+    "estimate_mle",
     "estimate_statespace",
     "estimate_threeom",
     "innovations",
+    "likelihood_ratio_test",
+    "log_likelihood",
     "sample_autocovariance",
     "simulate",
     "steady_state_gain",

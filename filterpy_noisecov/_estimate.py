@@ -11,6 +11,7 @@ from ._model import LinearModel
 from ._result import NoiseCovEstimate
 from ._validation import batch_size
 from .estimators import cm as _cm  # noqa: F401 - registers "cm"
+from .estimators import mle as _mle  # noqa: F401 - registers "mle"
 from .estimators import threeom as _threeom  # noqa: F401 - registers "threeom" and "ekf"
 from .estimators._registry import Data, get, make_options, methods
 from .exceptions import ModelError

@@ -8,6 +8,7 @@ from types import MappingProxyType
 from typing import Any, ClassVar
 
 import numpy as np
+from scipy.special import ndtri
 
 from ._linalg import FloatArray, boundary_mask
 
@@ -15,6 +16,7 @@ __all__ = [
     "BoolArray",
     "CMEstimate",
     "IdentifiabilityReport",
+    "MLEEstimate",
     "NoiseCovEstimate",
     "ThreeOMEstimate",
     "Trajectory",
@@ -475,4 +477,87 @@ class ThreeOMEstimate(NoiseCovEstimate):
         n_div = int(np.count_nonzero(self.diverged))
         if n_div:
             lines.append(f"  WARNING: diverged in {n_div} run(s) (Q, R set to NaN there)")
+        return lines
+
+
+@dataclass(frozen=True, eq=False)
+class MLEEstimate(NoiseCovEstimate):
+    """Result of maximum likelihood (:func:`estimate_mle`).
+
+    ``parameter_covariance`` is the inverse observed information in the free
+    entries of ``Q`` and ``R`` (NaN where the likelihood is flat).
+
+    Attributes
+    ----------
+    log_likelihood : float or (n_runs,) ndarray
+        The exact log-likelihood at the estimate (constants included).
+    aic, bic : float or (n_runs,) ndarray
+        ``2 k - 2 log L`` and ``k log(N_obs) - 2 log L`` (``k`` free parameters,
+        ``N_obs`` samples with at least one measured value).
+    converged : bool or (n_runs,) ndarray
+        False where the optimiser stopped before its tolerance.
+    iterations : int or (n_runs,) ndarray
+        Newton iterations.
+    at_zero : (k,) or (n_runs, k) bool ndarray
+        Entries whose maximum is at zero (on the boundary, reached exactly).
+    information : (k, k) or (n_runs, k, k) ndarray
+        Observed information (negative Hessian of the log-likelihood) in the entries.
+    n_observed : int or (n_runs,) ndarray
+        Scalar measurements in the likelihood (missing ones excluded).
+    n_evaluations : int
+        Filter passes (each with its score) the whole estimate took.
+    """
+
+    log_likelihood: Any
+    aic: Any
+    bic: Any
+    converged: Any
+    iterations: Any
+    at_zero: BoolArray
+    information: FloatArray
+    n_observed: Any
+    n_evaluations: int
+
+    _array_fields: ClassVar[tuple[str, ...]] = (
+        "log_likelihood",
+        "aic",
+        "bic",
+        "converged",
+        "iterations",
+        "at_zero",
+        "information",
+        "n_observed",
+    )
+
+    def confidence_intervals(self, level: float = 0.95) -> tuple[FloatArray, FloatArray]:
+        """Wald intervals of ``entries`` at ``level``: two-sided, except for an entry at zero,
+        whose interval is ``[0, z_level * se]`` (one-sided: the estimate cannot go below zero).
+
+        Returns
+        -------
+        (lower, upper) : ndarrays shaped like ``entries``
+        """
+        if not 0.0 < float(level) < 1.0:
+            raise ValueError(f"level must lie strictly between 0 and 1, got {level!r}.")
+        se = self.standard_errors
+        two_sided = float(ndtri(0.5 + 0.5 * level))
+        one_sided = float(ndtri(level))
+        lower = np.where(self.at_zero, 0.0, self.entries - two_sided * se)
+        upper = np.where(self.at_zero, one_sided * se, self.entries + two_sided * se)
+        return np.asarray(lower), np.asarray(upper)
+
+    def _extra_lines(self) -> list[str]:
+        ll = np.atleast_1d(self.log_likelihood)
+        lines = [
+            f"  samples per log {self.n_samples}; {self.n_evaluations} filter passes; "
+            + (
+                f"log-likelihood {float(ll[0]):.6g}, AIC {float(np.atleast_1d(self.aic)[0]):.6g}, "
+                f"BIC {float(np.atleast_1d(self.bic)[0]):.6g}"
+                if not self.batched
+                else f"mean log-likelihood {float(np.mean(ll)):.6g}"
+            )
+        ]
+        unconverged = int(np.count_nonzero(~np.atleast_1d(self.converged)))
+        if unconverged:
+            lines.append(f"  WARNING: not converged in {unconverged} run(s)")
         return lines

@@ -38,7 +38,9 @@ __all__ = [
 SYMMETRY_RTOL = 1e-9
 
 
-def as_float_array(value: ArrayLike, name: str, *, copy: bool = True) -> FloatArray:
+def as_float_array(
+    value: ArrayLike, name: str, *, copy: bool = True, allow_missing: bool = False
+) -> FloatArray:
     """Copy ``value`` into a float64 array, refusing anything that is not real numbers.
 
     With ``copy=False`` a float64 ndarray comes back as a read-only view (no copy
@@ -49,6 +51,7 @@ def as_float_array(value: ArrayLike, name: str, *, copy: bool = True) -> FloatAr
     nesting, booleans, complex numbers (never silently made real), objects such
     as None inside a list, and numpy masked arrays with masked entries (missing
     samples are not supported yet; an unmasked masked array is used as is).
+    With ``allow_missing``, masked entries and None become NaN (missing) instead.
     """
     if value is None:
         raise DimensionError(f"{name} is None; expected a numeric array.")
@@ -58,15 +61,7 @@ def as_float_array(value: ArrayLike, name: str, *, copy: bool = True) -> FloatAr
             "(numbers, or nested lists of numbers)."
         )
     if isinstance(value, np.ma.MaskedArray):
-        mask = np.ma.getmaskarray(value)
-        if np.any(mask):
-            first = tuple(int(i) for i in np.argwhere(mask)[0])
-            raise DataError(
-                f"{name} is a masked array with {int(mask.sum())} masked entries (first at index "
-                f"{first}); masked (missing) samples are not supported yet: estimate on an "
-                "unmasked stretch of the log."
-            )
-        value = np.ma.getdata(value)
+        value = _unmasked(value, name, allow_missing)
     try:
         raw = np.asarray(value)
     except (TypeError, ValueError) as exc:
@@ -87,12 +82,27 @@ def as_float_array(value: ArrayLike, name: str, *, copy: bool = True) -> FloatAr
             f"{name} could not be converted to a float array ({exc}); pass a numeric array "
             "(missing values such as None are not supported yet)."
         ) from exc
-    if kind == "O" and np.any(np.isnan(array)) and _holds_none(raw):
+    if kind == "O" and not allow_missing and np.any(np.isnan(array)) and _holds_none(raw):
         raise DataError(
             f"{name} contains None (a missing value); missing samples are not supported yet: "
             "estimate on a gap-free stretch of the log."
         )
     return array
+
+
+def _unmasked(value: np.ma.MaskedArray, name: str, allow_missing: bool) -> np.ndarray:
+    """The data of a masked array: masked entries as NaN (missing) or refused."""
+    mask = np.ma.getmaskarray(value)
+    if allow_missing and np.any(mask):
+        return np.asarray(np.ma.filled(np.ma.asarray(value, dtype=np.float64), np.nan))
+    if np.any(mask):
+        first = tuple(int(i) for i in np.argwhere(mask)[0])
+        raise DataError(
+            f"{name} is a masked array with {int(mask.sum())} masked entries (first at index "
+            f"{first}); masked (missing) samples are not supported yet: estimate on an "
+            "unmasked stretch of the log."
+        )
+    return np.asarray(np.ma.getdata(value))
 
 
 def _refuse_non_real(raw: np.ndarray, name: str) -> None:
@@ -205,14 +215,17 @@ def as_time_series(
     n_channels: int,
     *,
     channel_name: str,
+    allow_missing: bool = False,
 ) -> FloatArray:
     """Return measurements/inputs as ``(n_samples, c)`` or ``(n_runs, n_samples, c)``.
 
     A 1-D array is accepted as ``(n_samples, 1)`` only when ``n_channels == 1``.
-    Non-finite values are refused because missing samples are not supported.
+    Non-finite values are refused because missing samples are not supported,
+    except with ``allow_missing``: then NaN, None and masked entries are missing
+    samples (NaN in the result) and only infinities are refused.
     A float64 array is not copied: the result is a read-only view of it.
     """
-    array = as_float_array(value, name, copy=False)
+    array = as_float_array(value, name, copy=False, allow_missing=allow_missing)
     if array.ndim == 1 and n_channels == 1:
         array = array[:, None]
     if _is_column_log(value, array.shape, n_channels):
@@ -227,6 +240,13 @@ def as_time_series(
         raise DataError(f"{name} holds a batch of 0 runs; pass at least one log.")
     if array.shape[-2] == 0:
         raise DataError(f"{name} holds 0 samples; pass a log.")
+    if allow_missing:
+        if np.isinf(array).any():
+            raise DataError(
+                f"{name} contains {int(np.count_nonzero(np.isinf(array)))} infinite value(s); "
+                "mark a missing sample as NaN (or None, or masked), not as infinity."
+            )
+        return array
     if not all(np.isfinite(b).all() for b in _time_blocks(array.reshape(-1, *array.shape[-2:]))):
         flat_time = np.nonzero(~np.all(np.isfinite(array), axis=-1).reshape(-1, array.shape[-2]))
         first = int(flat_time[1].min())

@@ -275,7 +275,7 @@ def test_measurement_errors(two_state_logs):
     with pytest.raises(DimensionError, match=r"us was given but kf.B is None"):
         tune(kf, z[:1000], us=np.ones((1000, 1)))
     with pytest.raises(ModelError, match=r"method must be one of \("):
-        tune(kf, z[:1000], method="mle")
+        tune(kf, z[:1000], method="bogus")
     with pytest.raises(DimensionError, match="max_iterations must be a positive integer, got 0"):
         tune(kf, z[:1000], max_iterations=0)
     kf.Q = np.zeros((2, 2))

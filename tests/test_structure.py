@@ -259,7 +259,7 @@ LAYERS = [
     },
     {"_filters"},
     {"_simulate", "_innovations", "_gain"},
-    {"_autocovariance", "_crlb", "diagnostics", "examples"},
+    {"_autocovariance", "_crlb", "_likelihood", "diagnostics", "examples"},
     {"estimators"},
     {"_tuning", "_estimate"},
     {"adapters"},

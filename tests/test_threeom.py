@@ -371,7 +371,8 @@ def test_dispatcher_refuses_foreign_options(seed_model):
     ):
         estimate(seed_model, z, method="threeom", Q0=1.0, R0=1.0, filter_gain=[[0.2]])
     with pytest.raises(
-        ModelError, match=r"P0 \(for method=\['threeom', 'ekf'\]\) do not apply to method='cm'"
+        ModelError,
+        match=r"P0 \(for method=\['threeom', 'ekf', 'mle'\]\) do not apply to method='cm'",
     ):
         estimate(seed_model, z, filter_gain=[[0.2]], P0=1.0)
     with pytest.raises(ModelError, match="needs initial guesses Q0 and R0"):

@@ -315,7 +315,7 @@ def _set_up(
     Q0 = as_covariance(cast(ArrayLike, o.Q0), "Q0", model.n_noise)  # checked not None
     R0 = as_covariance(cast(ArrayLike, o.R0), "R0", model.n_outputs, positive_definite=True)
     ResolvedStructure(param_Q.structure, param_R.structure).require_free_parameters()
-    _require_identifiable(model, param_Q, param_R, Q0, R0)
+    require_identifiable(model, param_Q, param_R, Q0, R0)
     theta0 = np.concatenate([param_Q.initial(Q0), param_R.initial(R0)])
     k = theta0.size
     if zb.shape[1] * model.n_outputs < k:
@@ -412,7 +412,7 @@ def estimate_threeom(
     return run_threeom(model, Data(measurements, inputs, x0), opts)
 
 
-def _require_identifiable(
+def require_identifiable(
     model: LinearModel,
     param_Q: MatrixParametrisation,
     param_R: MatrixParametrisation,

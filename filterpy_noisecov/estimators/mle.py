@@ -1,0 +1,1016 @@
+"""Maximum likelihood (MLE): the exact Gaussian likelihood of the measurements.
+
+The log-likelihood and its exact score come from one pass of the Kalman filter
+with forward sensitivities (:mod:`filterpy_noisecov._likelihood`; constant gain
+once the Riccati recursion has settled). It is maximised over the free
+parameters of ``Q`` and ``R`` in log coordinates (log-variances, log-Cholesky
+factors of full matrices; positive by construction) by Newton's method, with
+the Hessian from differences of the exact score, a line search, and all runs
+of a batch stepped together. A variance whose maximum is at zero is reached
+exactly: once the iterate heads there and the one-sided derivative at zero
+says the likelihood falls, the variance is fixed at zero (``on_boundary``).
+
+Uncertainty comes from the observed information (the negative Hessian of the
+log-likelihood in the free entries of ``Q`` and ``R``); at a boundary the
+interval of that entry is one-sided.
+
+References
+----------
+J. Durbin, S. J. Koopman, *Time Series Analysis by State Space Methods*, 2nd
+ed., Oxford (2012), ch. 7 (maximum likelihood, the score, the stationary start).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any, Literal, NamedTuple, cast
+
+import numpy as np
+import scipy.optimize
+import scipy.stats
+from numpy.typing import ArrayLike
+
+from .._arguments import as_initial_state, as_inputs
+from .._batching import Batch
+from .._likelihood import (
+    RICCATI_TOLERANCE,
+    LikelihoodPass,
+    NoiseDerivatives,
+    Start,
+    known_start,
+    likelihood_pass,
+    stationary_start,
+)
+from .._linalg import FloatArray, spectral_radius
+from .._model import LinearModel, ResolvedStructure, check_model, resolve_noise_structure
+from .._parametrisation import START_FLOOR, MatrixParametrisation
+from .._result import BoolArray, MLEEstimate
+from .._threads import blas_limited
+from .._uncertainty import relative_standard_errors, warn_short_log
+from .._validation import as_covariance, as_time_series, data_scale
+from .._warnings import warn
+from ..exceptions import ConvergenceWarning, DataError, ModelError
+from ._registry import Data, Estimator, Options, cli_option, documented, make_options, register
+from .cm import run_cm
+from .threeom import require_identifiable
+
+__all__ = [
+    "MLE",
+    "LikelihoodRatioTest",
+    "MLEOptions",
+    "estimate_mle",
+    "likelihood_ratio_test",
+    "log_likelihood",
+    "run_mle",
+]
+
+Initialization = Literal["auto", "stationary", "known"]
+
+#: Newton stops when the predicted gain of the log-likelihood per scalar measurement is below this.
+DEFAULT_TOLERANCE = 1e-12
+#: Relative step of the score differences that give the Hessian.
+DIFFERENCE_STEP = 1e-5
+#: A log-variance below this share of its scale, still falling, is tested for a zero maximum.
+BOUNDARY_SHARE = 1e-3
+#: Most halvings of a Newton step before the run falls back to a quasi-Newton search.
+MAX_HALVINGS = 30
+
+
+def _count_flag(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class MLEOptions(Options):
+    """Options of maximum likelihood.
+
+    Parameters
+    ----------
+    P0 : (n, n) array_like, optional
+        Covariance of the first state ``x[0|-1]`` around ``x0`` (then
+        ``initialization="known"``).
+    initialization : {"auto", "stationary", "known"}, default "auto"
+        ``"stationary"``: the first state is drawn from the stationary
+        distribution of the model, ``P0 = F P0 F^T + G Q G^T``, which depends
+        on ``Q`` itself (statsmodels' default for a stationary model; needs a
+        stable, time-invariant ``F``). ``"known"``: from ``x0``, ``P0``.
+        ``"auto"``: known when ``P0`` is given, stationary otherwise.
+    max_iterations : int, default 50
+        Most Newton iterations.
+    tolerance : float, default 1e-12
+        Newton stops when the predicted gain of the log-likelihood (half the
+        Newton decrement) falls below this times the number of scalar
+        measurements.
+    riccati_tolerance : float, default 1e-12
+        Relative change of the filter covariance and its derivatives between
+        two steps below which the constant gain is used for the rest of the log
+        (0: never).
+    """
+
+    P0: ArrayLike | None = None
+    initialization: Initialization = "auto"
+    max_iterations: int = cli_option(50, _count_flag, "most Newton iterations (50)")
+    tolerance: float = DEFAULT_TOLERANCE
+    riccati_tolerance: float = RICCATI_TOLERANCE
+
+
+class _Problem:
+    """The likelihood of a batch of logs as a function of the log coordinates ``theta``."""
+
+    def __init__(
+        self,
+        model: LinearModel,
+        z: FloatArray,
+        u: FloatArray,
+        x0: FloatArray,
+        P0: FloatArray | None,
+        structure: ResolvedStructure,
+        riccati_tolerance: float,
+    ) -> None:
+        self.model, self.z, self.u, self.x0, self.P0 = model, z, u, x0, P0
+        self.structure = structure
+        self.param_Q = _log_parametrisation(structure.Q, "Q")
+        self.param_R = _log_parametrisation(structure.R, "R")
+        self.facts = (self.param_Q.facts(), self.param_R.facts())
+        self.kq = structure.Q.n_parameters
+        self.k = structure.n_parameters
+        self.tolerance = riccati_tolerance
+        self.n_evaluations = 0
+        logs = np.concatenate([self.facts[0][0], self.facts[1][0]])
+        #: Log coordinates that may reach zero exactly (their Jacobian at zero is linear).
+        self.can_vanish = logs & np.concatenate(
+            [
+                np.full(self.kq, _vanishes_linearly(self.param_Q)),
+                np.full(self.k - self.kq, _vanishes_linearly(self.param_R)),
+            ]
+        )
+        self.is_log = logs & (np.array([p.kind for p in self._params()]) == "log")
+
+    def _params(self) -> list[MatrixParametrisation]:
+        return [self.param_Q] * self.kq + [self.param_R] * (self.k - self.kq)
+
+    def matrices(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``Q``, ``R`` of each row of ``theta``."""
+        Q = self.param_Q.evaluate_with(theta[:, : self.kq], *self.facts[0])[0]
+        R = self.param_R.evaluate_with(theta[:, self.kq :], *self.facts[1])[0]
+        return Q, R
+
+    def noise(self, theta: FloatArray, linear: BoolArray | None = None) -> NoiseDerivatives:
+        """``Q``, ``R`` and their Jacobians; columns in ``linear`` (a ``(runs, k)`` mask) are
+        derivatives in the variance itself, not its logarithm (for the test at zero)."""
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            Q, dQ = self.param_Q.evaluate_with(theta[:, : self.kq], *self.facts[0])
+            R, dR = self.param_R.evaluate_with(theta[:, self.kq :], *self.facts[1])
+        runs = theta.shape[0]
+        g, p = self.model.n_noise, self.model.n_outputs
+        dQ_all = np.zeros((runs, self.k, g, g))
+        dR_all = np.zeros((runs, self.k, p, p))
+        dQ_all[:, : self.kq] = dQ
+        dR_all[:, self.kq :] = dR
+        if linear is not None and np.any(linear):
+            basis = np.zeros((self.k, max(g, p), max(g, p)))
+            basis[: self.kq, :g, :g] = self.structure.Q.basis
+            basis[self.kq :, :p, :p] = self.structure.R.basis
+            rows, cols = np.nonzero(linear)
+            q = cols < self.kq
+            dQ_all[rows[q], cols[q]] = basis[cols[q], :g, :g]
+            dR_all[rows[~q], cols[~q]] = basis[cols[~q], :p, :p]
+        return NoiseDerivatives(Q, R, dQ_all, dR_all)
+
+    def evaluate(
+        self,
+        theta: FloatArray,
+        rows: np.ndarray[Any, np.dtype[np.intp]],
+        *,
+        linear: BoolArray | None = None,
+        with_score: bool = True,
+    ) -> LikelihoodPass:
+        """Log-likelihood (and score in ``theta``) of the runs ``rows``."""
+        return self.run(self.noise(theta, linear), rows, with_score=with_score)
+
+    def linear_noise(self, entries: FloatArray) -> NoiseDerivatives:
+        """``Q``, ``R`` of the linear entries, with the structure's basis as Jacobian."""
+        Q, R = self.structure.split(entries)
+        runs = entries.shape[0]
+        g, p = self.model.n_noise, self.model.n_outputs
+        dQ = np.zeros((runs, self.k, g, g))
+        dR = np.zeros((runs, self.k, p, p))
+        dQ[:, : self.kq] = self.structure.Q.basis
+        dR[:, self.kq :] = self.structure.R.basis
+        return NoiseDerivatives(Q, R, dQ, dR)
+
+    def run(
+        self,
+        noise: NoiseDerivatives,
+        rows: np.ndarray[Any, np.dtype[np.intp]],
+        *,
+        with_score: bool = True,
+    ) -> LikelihoodPass:
+        """One filter pass over the runs ``rows``; ``-inf`` where the model breaks down."""
+        self.n_evaluations += 1
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            if self.P0 is None:
+                start = stationary_start(self.model, self.x0[rows], noise)
+            else:
+                start = known_start(self.x0[rows], self.P0, len(rows), self.k)
+            out = likelihood_pass(
+                self.model,
+                self.z[rows],
+                self.u[rows],
+                start,
+                noise,
+                with_score=with_score,
+                tolerance=self.tolerance,
+            )
+        bad = ~np.isfinite(out.log_likelihood) | ~np.all(np.isfinite(out.score), axis=1)
+        if np.any(bad):  # outside the model's domain (e.g. an overflowing variance)
+            out.log_likelihood[bad] = -np.inf
+            out.score[bad] = 0.0
+        return out
+
+
+def _log_parametrisation(structure: Any, symbol: str) -> MatrixParametrisation:
+    """Log coordinates where the structure allows them, linear otherwise."""
+    try:
+        return MatrixParametrisation(structure, "log", symbol)
+    except ModelError:
+        return MatrixParametrisation(structure, "linear", symbol)
+
+
+def _vanishes_linearly(param: MatrixParametrisation) -> bool:
+    """A log coordinate of this matrix can sit at exactly zero with a linear derivative there
+    (one variance per coordinate); a log-Cholesky factor of a full matrix cannot."""
+    return param.kind == "log" and (param.structure.kind != "full" or param.structure.size == 1)
+
+
+@dataclass
+class _Search:
+    """The iterate of every run and what is known about it."""
+
+    theta: FloatArray  # (runs, k)
+    loglik: FloatArray  # (runs,)
+    score: FloatArray  # (runs, k)
+    at_zero: BoolArray  # (runs, k): fixed at zero variance
+    converged: BoolArray  # (runs,)
+    iterations: np.ndarray[Any, np.dtype[np.int64]]
+    fallback: BoolArray  # (runs,): finished by the quasi-Newton fallback
+
+
+def _difference_steps(theta: FloatArray, problem: _Problem, scale: FloatArray) -> FloatArray:
+    """Per-coordinate steps: relative in log coordinates, in units of the matrix otherwise."""
+    return np.where(
+        problem.is_log, DIFFERENCE_STEP, DIFFERENCE_STEP * np.maximum(np.abs(theta), scale)
+    )
+
+
+def _hessian(
+    problem: _Problem,
+    theta: FloatArray,
+    score: FloatArray,
+    rows: np.ndarray[Any, np.dtype[np.intp]],
+    free: BoolArray,
+    scale: FloatArray,
+) -> FloatArray:
+    """Negative Hessian of the log-likelihood from forward differences of the exact score."""
+    runs, k = theta.shape
+    hess = np.zeros((runs, k, k))
+    steps = _difference_steps(theta, problem, scale)
+    for j in range(k):
+        if not np.any(free[:, j]):
+            continue
+        shifted = theta.copy()
+        shifted[:, j] += steps[:, j]
+        moved = problem.evaluate(shifted, rows).score
+        hess[:, :, j] = -(moved - score) / steps[:, j, None]
+    hess = 0.5 * (hess + np.swapaxes(hess, 1, 2))
+    pair = free[:, :, None] & free[:, None, :]
+    return np.where(pair, hess, np.eye(k))
+
+
+def _newton_direction(hess: FloatArray, score: FloatArray, free: BoolArray) -> FloatArray:
+    """``H^-1 g`` with the Hessian's eigenvalues made positive (a saddle-free Newton step)."""
+    w, v = np.linalg.eigh(hess)
+    top = np.abs(w).max(axis=1, keepdims=True)
+    w = np.maximum(np.abs(w), 1e-10 * top + 1e-300)
+    g = np.where(free, score, 0.0)
+    step = np.einsum("rij,rj->ri", v, np.einsum("rji,rj->ri", v, g) / w)
+    return np.where(free, step, 0.0)
+
+
+def _newton(
+    problem: _Problem,
+    search: _Search,
+    scale: FloatArray,
+    variance_scale: FloatArray,
+    max_iterations: int,
+    tolerance: float,
+    n_scalars: FloatArray,
+) -> None:
+    """Newton iterations of every unconverged run, in place."""
+    for _ in range(max_iterations):
+        active = np.flatnonzero(~search.converged & ~search.fallback)
+        if active.size == 0:
+            return
+        theta, score = search.theta[active], search.score[active]
+        free = ~search.at_zero[active]
+        hess = _hessian(problem, theta, score, active, free, scale[active])
+        step = _newton_direction(hess, score, free)
+        gain = 0.5 * np.einsum("rk,rk->r", step, score)
+        done = gain <= tolerance * n_scalars[active]
+        search.converged[active[done]] = True
+        search.iterations[active] += 1
+        moving = ~done
+        if not np.any(moving):
+            continue
+        act, step = active[moving], step[moving]
+        longest = np.abs(np.where(problem.is_log, step, 0.0)).max(axis=1)
+        step *= np.minimum(1.0, 2.0 / np.maximum(longest, 1e-300))[:, None]  # at most e^2
+        _to_zero(problem, search, act, step, variance_scale[act])
+        _line_search(problem, search, act, step)
+
+
+def _to_zero(
+    problem: _Problem,
+    search: _Search,
+    rows: np.ndarray[Any, np.dtype[np.intp]],
+    step: FloatArray,
+    variance_scale: FloatArray,
+) -> None:
+    """Fix at zero the variances that head there while the likelihood falls away from zero."""
+    theta = search.theta[rows]
+    with np.errstate(over="ignore"):
+        small = np.exp(theta) < BOUNDARY_SHARE * variance_scale
+    heading = problem.can_vanish & small & (step < 0) & ~search.at_zero[rows]
+    if not np.any(heading):
+        return
+    for j in np.flatnonzero(heading.any(axis=0)):
+        runs = np.flatnonzero(heading[:, j])
+        trial = theta[runs].copy()
+        trial[:, j] = -np.inf
+        linear = np.zeros(trial.shape, dtype=bool)
+        linear[:, j] = True
+        out = problem.evaluate(trial, rows[runs], linear=linear)
+        falls = (out.score[:, j] <= 0.0) & (out.log_likelihood >= search.loglik[rows[runs]])
+        hit = rows[runs[falls]]
+        if hit.size:
+            search.theta[hit, j] = -np.inf
+            search.at_zero[hit, j] = True
+            search.loglik[hit] = out.log_likelihood[falls]
+            score = out.score[falls]
+            score[:, j] = 0.0
+            search.score[hit] = score
+            step[runs[falls]] = 0.0
+
+
+def _line_search(
+    problem: _Problem,
+    search: _Search,
+    rows: np.ndarray[Any, np.dtype[np.intp]],
+    step: FloatArray,
+) -> None:
+    """Backtracking (Armijo) along each run's Newton step, in place."""
+    gain = np.einsum("rk,rk->r", step, search.score[rows])
+    length = np.ones(rows.size)
+    pending = np.arange(rows.size)
+    for _ in range(MAX_HALVINGS):
+        trial = search.theta[rows[pending]] + length[pending, None] * step[pending]
+        trial = np.where(search.at_zero[rows[pending]], -np.inf, trial)
+        out = problem.evaluate(trial, rows[pending])
+        ok = (
+            out.log_likelihood
+            >= search.loglik[rows[pending]] + 1e-4 * length[pending] * gain[pending]
+        )
+        take = rows[pending[ok]]
+        search.theta[take] = trial[ok]
+        search.loglik[take] = out.log_likelihood[ok]
+        search.score[take] = np.where(search.at_zero[take], 0.0, out.score[ok])
+        pending = pending[~ok]
+        if pending.size == 0:
+            return
+        length[pending] *= 0.5
+    search.fallback[rows[pending]] = True
+
+
+def _quasi_newton(problem: _Problem, search: _Search, max_iterations: int) -> None:
+    """Finish the runs Newton could not, one by one, with BFGS on the exact score."""
+    for r in np.flatnonzero(search.fallback & ~search.converged):
+        rows = np.array([r])
+        free = ~search.at_zero[r]
+        base = search.theta[r].copy()
+
+        def objective(
+            x: FloatArray,
+            base: FloatArray = base,
+            free: BoolArray = free,
+            rows: np.ndarray[Any, np.dtype[np.intp]] = rows,
+        ) -> Any:
+            theta = base.copy()
+            theta[free] = x
+            out = problem.evaluate(theta[None], rows)
+            if not np.isfinite(out.log_likelihood[0]):
+                return np.inf, np.zeros(x.size)
+            return -out.log_likelihood[0], -out.score[0, free]
+
+        found = scipy.optimize.minimize(
+            objective, base[free], jac=True, method="BFGS", options={"maxiter": 20 * max_iterations}
+        )
+        theta = base.copy()
+        theta[free] = found.x
+        out = problem.evaluate(theta[None], rows)
+        if out.log_likelihood[0] >= search.loglik[r]:
+            search.theta[r], search.loglik[r] = theta, out.log_likelihood[0]
+            search.score[r] = np.where(free, out.score[0], 0.0)
+        search.converged[r] = bool(found.success)
+
+
+class _Uncertainty(NamedTuple):
+    information: FloatArray  # (runs, k, k) observed, in the linear entries
+    covariance: FloatArray  # (runs, k, k)
+    flat: BoolArray  # (runs,)
+
+
+def _observed_information(
+    problem: _Problem, entries: FloatArray, at_zero: BoolArray, sizes: FloatArray
+) -> _Uncertainty:
+    """Negative Hessian of the log-likelihood in the free entries (central differences of
+    the exact score; one-sided for an entry at zero), and its inverse."""
+    runs, k = entries.shape
+    rows = np.arange(runs)
+    info = np.zeros((runs, k, k))
+    steps = 1e-4 * sizes
+    for j in range(k):
+        up, down = entries.copy(), entries.copy()
+        up[:, j] += steps[:, j]
+        down[:, j] -= np.where(at_zero[:, j], 0.0, steps[:, j])
+        width = np.where(at_zero[:, j], 1.0, 2.0) * steps[:, j]
+        rise = problem.run(problem.linear_noise(up), rows).score
+        fall = problem.run(problem.linear_noise(down), rows).score
+        info[:, :, j] = -(rise - fall) / width[:, None]
+    info = 0.5 * (info + np.swapaxes(info, 1, 2))
+    covariance = np.full((runs, k, k), np.nan)
+    flat = np.zeros(runs, dtype=bool)
+    for r in range(runs):
+        if not np.all(np.isfinite(info[r])):
+            flat[r] = True
+            continue
+        w, v = np.linalg.eigh(info[r])
+        if w[0] <= 1e-10 * abs(w[-1]):
+            flat[r] = True
+            continue
+        covariance[r] = (v / w) @ v.T
+    return _Uncertainty(info, covariance, flat)
+
+
+def _release_zeros(
+    problem: _Problem, search: _Search, variance_scale: FloatArray, n_scalars: FloatArray
+) -> BoolArray:
+    """Free the variances fixed at zero whose one-sided derivative there turned positive
+    (the other parameters moved since); True for the runs that must search again."""
+    rows = np.flatnonzero(search.at_zero.any(axis=1))
+    again = np.zeros(search.theta.shape[0], dtype=bool)
+    if rows.size == 0:
+        return again
+    out = problem.evaluate(search.theta[rows], rows, linear=search.at_zero[rows])
+    rise = out.score * BOUNDARY_SHARE * variance_scale[rows]
+    wrong = search.at_zero[rows] & (rise > 1e-9 * n_scalars[rows, None])
+    for i in np.flatnonzero(wrong.any(axis=1)):
+        r = rows[i]
+        for j in np.flatnonzero(wrong[i]):
+            search.theta[r, j] = np.log(10 * BOUNDARY_SHARE * variance_scale[r, j])
+            search.at_zero[r, j] = False
+        again[r] = True
+    if np.any(again):
+        idx = np.flatnonzero(again)
+        fresh = problem.evaluate(search.theta[idx], idx)
+        search.loglik[idx], search.score[idx] = fresh.log_likelihood, fresh.score
+        search.converged[idx] = False
+        search.fallback[idx] = False
+    return again
+
+
+def _variance_scales(model: LinearModel, z: FloatArray, k_q: int, k: int) -> FloatArray:
+    """A natural size of each parameter of each run: the measurements' mean square for ``R``,
+    that over ``||H G||^2`` for ``Q`` (for boundary tests and difference steps)."""
+    with np.errstate(invalid="ignore"):
+        square = np.nanmean(z.reshape(z.shape[0], -1) ** 2, axis=1)
+    square = np.where(np.isfinite(square) & (square > 0), square, 1.0)
+    gain = float(np.sum((model.H @ model.G) ** 2)) if not model.is_time_varying else 1.0
+    q_scale = square / max(gain / max(model.n_outputs, 1), 1e-300)
+    return np.concatenate(
+        [np.repeat(q_scale[:, None], k_q, axis=1), np.repeat(square[:, None], k - k_q, axis=1)],
+        axis=1,
+    )
+
+
+def _starting_point(
+    model: LinearModel, data: Data, o: MLEOptions, batch: Batch, missing: bool
+) -> tuple[FloatArray, FloatArray, str]:
+    """``Q``, ``R`` per run to start from: the guesses, or the correlation method's estimate."""
+    runs = batch.n_runs
+    if (o.Q0 is None) != (o.R0 is None):
+        raise ModelError("give both Q0 and R0 (a starting point), or neither (start from CM).")
+    if o.Q0 is not None and o.R0 is not None:
+        Q0 = as_covariance(o.Q0, "Q0", model.n_noise)
+        R0 = as_covariance(o.R0, "R0", model.n_outputs)
+        return (
+            np.broadcast_to(Q0, (runs, *Q0.shape)),
+            np.broadcast_to(R0, (runs, *R0.shape)),
+            "Q0, R0",
+        )
+    if model.is_time_varying or missing or spectral_radius(model.F) >= 1.0:
+        why = (
+            "the model is time-varying"
+            if model.is_time_varying
+            else "measurements are missing"
+            if missing
+            else "F is not stable (the K = 0 predictor diverges)"
+        )
+        raise ModelError(
+            f"method='mle' starts from the correlation method's estimate, which is not available "
+            f"here ({why}); give a starting point Q0=..., R0=... (e.g. the filter's current Q, R)."
+        )
+    cm_options = make_options(
+        "cm",
+        {"filter_gain": np.zeros((model.n_states, model.n_outputs)), "structure": o.structure},
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the MLE reports on its own answer, not its start
+        start = run_cm(model, data, cast(Any, cm_options))
+    Q = np.asarray(start.Q).reshape(runs, model.n_noise, model.n_noise)
+    R = np.asarray(start.R).reshape(runs, model.n_outputs, model.n_outputs)
+    return Q, R, "correlation method (K = 0 predictor)"
+
+
+def _initial_theta(
+    problem: _Problem, Q: FloatArray, R: FloatArray, scale: FloatArray
+) -> FloatArray:
+    """Log coordinates of each run's start, all runs at once (what
+    :meth:`MatrixParametrisation.initial` gives one matrix; an all-zero matrix is lifted to a
+    small multiple of its natural scale first: a logarithm has no zero)."""
+    parts = []
+    for param, M, s in (
+        (problem.param_Q, Q, scale[:, : problem.kq]),
+        (problem.param_R, R, scale[:, problem.kq :]),
+    ):
+        if param.n_parameters == 0:
+            parts.append(np.zeros((M.shape[0], 0)))
+            continue
+        M = 0.5 * (M + np.swapaxes(M, 1, 2))
+        if param.kind == "linear":
+            parts.append(param.structure.parameters(M))
+            continue
+        empty = ~np.any(np.diagonal(M, axis1=1, axis2=2) > 0, axis=1)
+        lift = np.where(empty, BOUNDARY_SHARE * s.max(axis=1), 0.0)
+        M = M + lift[:, None, None] * np.eye(M.shape[1])
+        parts.append(_log_coordinates(param, M))
+    return np.concatenate(parts, axis=1)
+
+
+def _log_coordinates(param: MatrixParametrisation, M: FloatArray) -> FloatArray:
+    """Batched :meth:`MatrixParametrisation.initial` for log coordinates (same floors)."""
+    diag, index = param.facts()
+    if param.structure.kind == "full":
+        w, v = np.linalg.eigh(M)
+        floor = START_FLOOR * w.max(axis=1, keepdims=True)
+        L = np.linalg.cholesky((v * np.maximum(w, floor)[:, None, :]) @ np.swapaxes(v, 1, 2))
+        values = L[:, index[:, 0], index[:, 1]]
+        return np.where(diag, 2.0 * np.log(np.where(diag, values, 1.0)), values)
+    linear = param.structure.parameters(M)
+    top = np.abs(M).max(axis=(1, 2))
+    largest = np.where(diag, linear, -np.inf).max(axis=1, initial=0.0)
+    floor = START_FLOOR * np.maximum(largest, top)
+    positive = np.maximum(np.where(diag, linear, 1.0), floor[:, None])
+    return np.where(diag, np.log(positive), linear)
+
+
+@blas_limited  # small products in a loop over time: a second BLAS thread only waits
+def run_mle(model: LinearModel, data: Data, options: MLEOptions) -> MLEEstimate:
+    """Maximum likelihood's entry function (see :func:`estimate_mle`)."""
+    o = options
+    check_model(model)
+    model.require_discrete("maximum likelihood")
+    model.require_noise_inputs("maximum likelihood")
+    batch, ub, x0 = _checked_data(model, data)
+    zb = batch.runs
+    initialization, P0 = _initialization(model, o)
+    structure = resolve_noise_structure(o.structure, model.n_noise, model.n_outputs)
+    structure.require_free_parameters()
+    n_scalars = (~np.isnan(zb)).sum(axis=(1, 2)).astype(np.float64)
+    if float(n_scalars.min()) < structure.n_parameters:
+        raise DataError(
+            f"maximum likelihood needs at least as many measured values as parameters: "
+            f"{int(n_scalars.min())} for {structure.n_parameters} parameters; use a longer log."
+        )
+    for name, value in (("max_iterations", o.max_iterations), ("tolerance", o.tolerance)):
+        if not (isinstance(value, (int, float)) and value > 0):
+            raise ModelError(f"{name} must be a positive number, got {value!r}.")
+    problem = _Problem(model, zb, ub, x0, P0, structure, float(o.riccati_tolerance))
+    Q0, R0, started_from = _starting_point(model, data, o, batch, bool(np.isnan(zb).any()))
+    if not model.is_time_varying:
+        require_identifiable(model, problem.param_Q, problem.param_R, Q0[0], R0[0])
+    scale = _variance_scales(model, zb, problem.kq, structure.n_parameters)
+    search, fell_back = _maximise(problem, _initial_theta(problem, Q0, R0, scale), o, scale)
+    recorded = {
+        "initialization": initialization,
+        "P0": P0,
+        "start": started_from,
+        "x0_given": data.x0 is not None,
+        "max_iterations": int(o.max_iterations),
+        "tolerance": float(o.tolerance),
+        "riccati_tolerance": float(o.riccati_tolerance),
+        "time_varying": model.is_time_varying,
+    }
+    return _result(problem, search, batch, scale, n_scalars, fell_back, recorded)
+
+
+def _checked_data(model: LinearModel, data: Data) -> tuple[Batch, FloatArray, FloatArray]:
+    """The measurements (NaN = missing) as a batch, the inputs and ``x0`` per run."""
+    z = as_time_series(
+        data.measurements,
+        "measurements",
+        model.n_outputs,
+        channel_name="n_outputs",
+        allow_missing=True,
+    )
+    batch = Batch.of(z)
+    zb = batch.runs
+    if np.all(np.isnan(zb)):
+        raise DataError("measurements are all missing (NaN); nothing to estimate from.")
+    data_scale(np.nan_to_num(zb))  # refuses data whose covariances leave float64
+    if model.n_steps is not None and zb.shape[1] > model.n_steps:
+        raise ModelError(
+            f"measurements have {zb.shape[1]} samples but the time-varying model only "
+            f"{model.n_steps} steps."
+        )
+    raw_u = data.inputs
+    u = as_inputs(model, raw_u, zb if raw_u is None or np.ndim(raw_u) == 3 else z)
+    ub = np.broadcast_to(u if u.ndim == 3 else u[None], (*zb.shape[:-1], model.n_inputs))
+    x0 = np.broadcast_to(
+        as_initial_state(model, data.x0, zb.shape[:1]), (zb.shape[0], model.n_states)
+    )
+    return batch, np.asarray(ub), x0
+
+
+def _maximise(
+    problem: _Problem, theta: FloatArray, o: MLEOptions, scale: FloatArray
+) -> tuple[_Search, BoolArray]:
+    """Newton from ``theta`` (BFGS where it stalls), releasing zeros the optimum left; the
+    search and which runs needed the fallback."""
+    runs = theta.shape[0]
+    n_scalars = (~np.isnan(problem.z)).sum(axis=(1, 2)).astype(np.float64)
+    first = problem.evaluate(theta, np.arange(runs))
+    search = _Search(
+        theta,
+        first.log_likelihood.copy(),
+        first.score.copy(),
+        np.zeros((runs, problem.k), dtype=bool),
+        np.zeros(runs, dtype=bool),
+        np.zeros(runs, dtype=np.int64),
+        ~np.isfinite(first.log_likelihood),
+    )
+    step_scale = np.where(problem.is_log, 1.0, np.sqrt(scale))
+    fell_back = np.zeros(runs, dtype=bool)
+    for _ in range(3):
+        _newton(problem, search, step_scale, scale, int(o.max_iterations), o.tolerance, n_scalars)
+        fell_back |= search.fallback
+        _quasi_newton(problem, search, int(o.max_iterations))
+        if not np.any(_release_zeros(problem, search, scale, n_scalars)):
+            break
+    return search, fell_back
+
+
+def _initialization(model: LinearModel, o: MLEOptions) -> tuple[str, FloatArray | None]:
+    """Which start of the state the likelihood uses, and ``P0`` when it is known."""
+    kind = o.initialization
+    if kind not in ("auto", "stationary", "known"):
+        raise ModelError(f"initialization must be 'auto', 'stationary' or 'known', got {kind!r}.")
+    if kind == "auto":
+        kind = "known" if o.P0 is not None else "stationary"
+    if kind == "known":
+        if o.P0 is None:
+            raise ModelError("initialization='known' needs P0 (the covariance of x0).")
+        return kind, as_covariance(o.P0, "P0", model.n_states)
+    if o.P0 is not None:
+        raise ModelError(
+            "P0 was given with initialization='stationary', which computes P0 from Q; drop "
+            "one of them."
+        )
+    if model.is_time_varying:
+        raise ModelError(
+            "the stationary start needs a time-invariant model; give P0 (and x0) for a "
+            "time-varying one."
+        )
+    radius = spectral_radius(model.F)
+    if radius >= 1.0:
+        raise ModelError(
+            f"the stationary start needs a stable F, but its spectral radius is {radius:.6g} (a "
+            "random walk or an unstable mode has no stationary distribution); give the "
+            "covariance of the first state, P0=... (and x0=...), e.g. a large P0 for an "
+            "unknown start."
+        )
+    return kind, None
+
+
+def _result(
+    problem: _Problem,
+    search: _Search,
+    batch: Batch,
+    scale: FloatArray,
+    n_scalars: FloatArray,
+    fell_back: BoolArray,
+    recorded: dict[str, Any],
+) -> MLEEstimate:
+    """Q, R, the observed information, boundary and convergence reports."""
+    structure = problem.structure
+    with np.errstate(all="ignore"):
+        Q, R = problem.matrices(search.theta)
+    entries = np.concatenate([structure.Q.parameters(Q), structure.R.parameters(R)], axis=1)
+    with np.errstate(all="ignore"):
+        sizes = 1.0 / relative_standard_errors(structure, entries, np.ones_like(entries))
+    sizes = np.where(np.isfinite(sizes) & (sizes > 0), sizes, BOUNDARY_SHARE * scale)
+    uncertainty = _observed_information(problem, entries, search.at_zero, sizes)
+    final = problem.run(
+        problem.linear_noise(entries), np.arange(entries.shape[0]), with_score=False
+    )
+    loglik = final.log_likelihood
+    k = problem.k
+    samples = (~np.all(np.isnan(problem.z), axis=2)).sum(axis=1)
+    notes = _notes(problem, search, uncertainty, fell_back, batch)
+    if not np.all(search.converged):
+        bad = int((~search.converged).sum())
+        warn(
+            f"maximum likelihood did not converge in {bad} of {batch.n_runs} run(s) within "
+            f"{recorded['max_iterations']} Newton iterations and the quasi-Newton fallback; see "
+            "result.converged (a flat likelihood or a poor start: try Q0, R0 nearer the answer).",
+            ConvergenceWarning,
+        )
+    se = np.sqrt(np.maximum(np.diagonal(uncertainty.covariance, axis1=1, axis2=2), 0.0))
+    ok = ~uncertainty.flat
+    if np.any(ok):
+        relative = relative_standard_errors(structure, entries[ok], se[ok])
+        warn_short_log(
+            structure.names, relative, np.zeros(relative.shape, dtype=bool), problem.z.shape[1]
+        )
+    pick = batch.pick
+    names = problem.param_Q.names + problem.param_R.names
+    return MLEEstimate(
+        Q=pick(Q),
+        R=pick(R),
+        method="mle",
+        variant=f"exact likelihood, {recorded['initialization']} start",
+        options=recorded,
+        parameter_names=names,
+        theta=pick(search.theta),
+        n_samples=problem.z.shape[1],
+        entry_names=structure.names,
+        entries=pick(entries),
+        parameter_covariance=pick(uncertainty.covariance),
+        on_boundary=pick(np.asarray(search.at_zero.any(axis=1))),
+        notes=notes,
+        structure=structure,
+        log_likelihood=pick(loglik),
+        aic=pick(2.0 * k - 2.0 * loglik),
+        bic=pick(k * np.log(np.maximum(samples, 1)) - 2.0 * loglik),
+        converged=pick(search.converged),
+        iterations=pick(search.iterations),
+        at_zero=pick(search.at_zero),
+        information=pick(uncertainty.information),
+        n_observed=pick(n_scalars.astype(np.int64)),
+        n_evaluations=problem.n_evaluations,
+    )
+
+
+def _notes(
+    problem: _Problem,
+    search: _Search,
+    uncertainty: _Uncertainty,
+    fell_back: BoolArray,
+    batch: Batch,
+) -> tuple[str, ...]:
+    notes = []
+    names = problem.structure.names
+    zeros = search.at_zero
+    if np.any(zeros):
+        which = [names[j] for j in np.flatnonzero(zeros.any(axis=0))]
+        where = "" if batch.single else f" in {int(zeros.any(axis=1).sum())} run(s)"
+        notes.append(
+            f"{', '.join(which)} at zero{where}: the likelihood is highest there (the one-sided "
+            "derivative at zero is negative); its confidence interval is one-sided, [0, upper]."
+        )
+    if np.any(uncertainty.flat):
+        where = "" if batch.single else f" in {int(uncertainty.flat.sum())} run(s)"
+        notes.append(
+            f"the observed information is singular{where}: the likelihood is flat in some "
+            "direction, so those standard errors are NaN (fix a parameter or use a simpler "
+            "structure)."
+        )
+    if np.any(fell_back):
+        notes.append(
+            f"Newton's line search stalled in {int(fell_back.sum())} run(s); they were finished "
+            "by BFGS on the exact score."
+        )
+    return tuple(notes)
+
+
+def log_likelihood(
+    model: LinearModel,
+    Q: ArrayLike,
+    R: ArrayLike,
+    measurements: ArrayLike,
+    *,
+    inputs: ArrayLike | None = None,
+    x0: ArrayLike | None = None,
+    P0: ArrayLike | None = None,
+) -> Any:
+    """Exact Gaussian log-likelihood of the measurements under ``(Q, R)``.
+
+    The prediction-error decomposition of the Kalman filter from ``x0`` (zeros)
+    and ``P0``; without ``P0`` the first state is drawn from the stationary
+    distribution (stable, time-invariant ``F``). NaN entries are missing.
+
+    Parameters
+    ----------
+    model : LinearModel
+    Q, R : array_like
+    measurements : (N, p) or (n_runs, N, p) array_like
+    inputs : (N, m) or (n_runs, N, m) array_like, optional
+    x0 : (n,) or (n_runs, n) array_like, optional
+    P0 : (n, n) array_like, optional
+
+    Returns
+    -------
+    float or (n_runs,) ndarray
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, simulate, log_likelihood
+    >>> model = LinearModel([[0.9]], [[1.0]])
+    >>> z = simulate(model, 0.5, 1.0, 1000, rng=0)
+    >>> bool(log_likelihood(model, 0.5, 1.0, z) > log_likelihood(model, 2.0, 0.2, z))
+    True
+    """
+    check_model(model)
+    z = as_time_series(
+        measurements,
+        "measurements",
+        model.n_outputs,
+        channel_name="n_outputs",
+        allow_missing=True,
+    )
+    batch = Batch.of(z)
+    zb = batch.runs
+    Q_arr = as_covariance(Q, "Q", model.n_noise)
+    R_arr = as_covariance(R, "R", model.n_outputs)
+    u = as_inputs(model, inputs, zb if inputs is None or np.ndim(inputs) == 3 else z)
+    ub = np.broadcast_to(u if u.ndim == 3 else u[None], (*zb.shape[:-1], model.n_inputs))
+    runs = zb.shape[0]
+    x = np.broadcast_to(as_initial_state(model, x0, zb.shape[:1]), (runs, model.n_states))
+    _, P0_arr = _initialization(model, MLEOptions(P0=P0))
+    noise = NoiseDerivatives(
+        np.broadcast_to(Q_arr, (runs, *Q_arr.shape)),
+        np.broadcast_to(R_arr, (runs, *R_arr.shape)),
+        np.zeros((runs, 0, *Q_arr.shape)),
+        np.zeros((runs, 0, *R_arr.shape)),
+    )
+    start: Start = (
+        stationary_start(model, x, noise) if P0_arr is None else known_start(x, P0_arr, runs, 0)
+    )
+    out = likelihood_pass(model, zb, np.asarray(ub), start, noise, with_score=False)
+    value = batch.pick(out.log_likelihood)
+    return float(value) if batch.single else value
+
+
+class LikelihoodRatioTest(NamedTuple):
+    """A likelihood-ratio test of a restricted structure against a more general one.
+
+    Attributes
+    ----------
+    statistic : float or (n_runs,) ndarray
+        ``2 (log L_general - log L_restricted)``.
+    df : int
+        Difference in free parameters.
+    p_value : float or (n_runs,) ndarray
+        ``P(chi2_df > statistic)``; conservative (too large) when the restriction
+        puts a variance on the boundary, where the null distribution is a mixture
+        of chi-square laws.
+    """
+
+    statistic: Any
+    df: int
+    p_value: Any
+
+
+def likelihood_ratio_test(restricted: MLEEstimate, general: MLEEstimate) -> LikelihoodRatioTest:
+    """Test a restricted structure (e.g. diagonal ``Q``) against a general one (full ``Q``).
+
+    Both estimates must come from ``method="mle"`` on the same measurements, with
+    the restricted structure nested in the general one.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov import LinearModel, NoiseStructure, estimate, simulate
+    >>> from filterpy_noisecov import likelihood_ratio_test
+    >>> model = LinearModel([[0.8, 0.1], [0.0, 0.6]], np.eye(2))
+    >>> z = simulate(model, np.diag([0.5, 0.3]), np.eye(2), 3000, rng=2)
+    >>> diagonal = estimate(model, z, method="mle", structure=NoiseStructure(Q="diagonal"))
+    >>> full = estimate(model, z, method="mle")
+    >>> test = likelihood_ratio_test(diagonal, full)
+    >>> test.df, bool(test.p_value > 0.01)
+    (1, True)
+    """
+    for name, est in (("restricted", restricted), ("general", general)):
+        if not isinstance(est, MLEEstimate):
+            raise ModelError(
+                f"{name} must be an estimate from method='mle', got {type(est).__name__}."
+            )
+    df = len(general.entry_names) - len(restricted.entry_names)
+    if df <= 0:
+        raise ModelError(
+            f"the general structure must have more free parameters than the restricted one "
+            f"({len(general.entry_names)} vs {len(restricted.entry_names)}); swap the arguments."
+        )
+    if restricted.n_samples != general.n_samples or np.shape(restricted.Q) != np.shape(general.Q):
+        raise ModelError("both estimates must come from the same measurements.")
+    statistic = 2.0 * (np.asarray(general.log_likelihood) - np.asarray(restricted.log_likelihood))
+    statistic = np.maximum(statistic, 0.0)  # a nested maximum cannot be lower (round-off)
+    p_value = scipy.stats.chi2.sf(statistic, df)
+    if np.ndim(statistic) == 0:
+        return LikelihoodRatioTest(float(statistic), df, float(p_value))
+    return LikelihoodRatioTest(statistic, df, p_value)
+
+
+@documented(MLEOptions)
+def estimate_mle(
+    model: LinearModel,
+    measurements: ArrayLike,
+    *,
+    inputs: ArrayLike | None = None,
+    x0: ArrayLike | None = None,
+    **options: Any,
+) -> MLEEstimate:
+    """Estimate Q and R by maximising the exact Gaussian likelihood of the measurements.
+
+    Works for time-invariant and time-varying models, with known inputs, missing
+    measurements (NaN rows or entries, masked arrays, None) and a batch of logs
+    (all runs stepped together). Starts from the correlation method's estimate
+    (K = 0 predictor) unless ``Q0`` and ``R0`` are given.
+
+    Parameters
+    ----------
+    model : LinearModel
+    measurements : (N, p) or (n_runs, N, p) array_like
+        NaN marks a missing value.
+    inputs : (N, m) or (n_runs, N, m) array_like, optional
+        Known inputs (required when the model has ``B``/``D``).
+    x0 : (n,) or (n_runs, n) array_like, optional
+        Mean of the first state (zeros).
+    {options}
+
+    Returns
+    -------
+    MLEEstimate
+        ``entries`` with standard errors from the observed information,
+        ``log_likelihood``, ``aic``, ``bic``, ``converged`` and
+        :meth:`MLEEstimate.confidence_intervals`.
+
+    Raises
+    ------
+    ModelError
+        An unstable ``F`` with the stationary start (give ``P0``), or no
+        starting point where CM cannot give one.
+    IdentifiabilityError
+        A structure the data cannot determine.
+
+    Warns
+    -----
+    ConvergenceWarning
+        A run that did not converge.
+    ShortLogWarning
+        A standard error above half its parameter's size.
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, simulate, estimate_mle
+    >>> model = LinearModel([[0.9]], [[1.0]])
+    >>> z = simulate(model, 0.5, 1.0, 2000, rng=1)
+    >>> est = estimate_mle(model, z)
+    >>> bool(abs(est.Q[0, 0] - 0.5) < 3 * est.standard_errors[0]), bool(est.converged)
+    (True, True)
+    """
+    opts = cast(MLEOptions, make_options("mle", options))
+    return run_mle(model, Data(measurements, inputs, x0), opts)
+
+
+MLE = register(
+    Estimator(
+        "mle",
+        MLEOptions,
+        run_mle,
+        "maximum likelihood: exact Gaussian likelihood, Newton on the exact score",
+    )
+)
