@@ -31,10 +31,12 @@ from typing import NamedTuple
 
 import numpy as np
 import scipy.fft
+import scipy.linalg
 
 from ._innovations import filtered_innovations
 from ._linalg import FloatArray, SchurForm, inverse_and_logdet
 from ._model import LinearModel
+from .exceptions import ModelError
 
 __all__ = [
     "DECAY_TOLERANCE",
@@ -42,6 +44,7 @@ __all__ = [
     "LikelihoodPass",
     "NoiseDerivatives",
     "Start",
+    "diffuse_start",
     "known_start",
     "likelihood_pass",
     "stationary_start",
@@ -49,6 +52,8 @@ __all__ = [
 
 #: Relative change of ``P`` and ``dP`` between two steps below which the filter is steady.
 RICCATI_TOLERANCE = 1e-12
+#: Diffuse columns below this size (the start's columns are orthonormal) no longer count.
+DIFFUSE_DECAY = 1e-10
 #: Powers of the closed-loop matrix below this (Frobenius) norm are dropped from the score.
 DECAY_TOLERANCE = 1e-15
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -79,11 +84,13 @@ class NoiseDerivatives:
 
 @dataclass(frozen=True)
 class Start:
-    """Prior of the first state, ``x[0|-1] ~ N(x0, P0)``, and ``dP0`` per parameter."""
+    """Prior of the first state, ``x[0|-1] = x0 + A0 delta + N(0, P0)``, ``dP0`` per
+    parameter, with ``delta`` diffuse (a flat prior; ``A0`` orthonormal, often empty)."""
 
     x0: FloatArray  # (runs, n)
     P0: FloatArray  # (runs, n, n)
     dP0: FloatArray  # (runs, k, n, n)
+    A0: FloatArray | None = None  # (n, d)
 
 
 class LikelihoodPass(NamedTuple):
@@ -128,6 +135,38 @@ def stationary_start(model: LinearModel, x0: FloatArray, noise: NoiseDerivatives
     return Start(np.broadcast_to(x0, (runs, n)).copy(), solved[:, 0], solved[:, 1:])
 
 
+def diffuse_start(model: LinearModel, x0: FloatArray, noise: NoiseDerivatives) -> Start:
+    """Exact diffuse start of the modes with ``|lambda| >= 1``, stationary start of the rest.
+
+    With the real Schur form ``F = U T U^T`` ordered so that the ``d`` unstable
+    eigenvalues come first, ``U1 = U[:, :d]`` spans the unstable invariant subspace
+    (diffuse: a flat prior) and the coordinates ``y2 = U2^T x`` follow the stable
+    ``T22``: ``P0 = U2 S U2^T`` with ``S = T22 S T22^T + U2^T G Q G^T U2``. The
+    likelihood is the limit ``log p + (d / 2) log kappa`` of the prior
+    ``kappa U1 U1^T`` (Durbin & Koopman's diffuse log-likelihood), computed with
+    the augmented filter of de Jong.
+    """
+    runs, k = noise.dQ.shape[:2]
+    n = model.n_states
+    T, U, d = scipy.linalg.schur(
+        model.F, output="real", sort=lambda re, im: re * re + im * im >= 1.0 - UNIT_ROOT_SLACK
+    )
+    U1, U2 = U[:, :d], U[:, d:]
+    drive = np.concatenate([noise.Q[:, None], noise.dQ], axis=1)
+    inner = U2.T @ model.G
+    if n - d:
+        rhs = (inner @ drive @ inner.T).reshape(-1, n - d, n - d)
+        solved = SchurForm(T[d:, d:]).solve_stein(rhs).reshape(runs, 1 + k, n - d, n - d)
+    else:
+        solved = np.zeros((runs, 1 + k, 0, 0))
+    P = U2 @ solved @ U2.T
+    return Start(np.broadcast_to(x0, (runs, n)).copy(), P[:, 0], P[:, 1:], U1 if d else None)
+
+
+#: Eigenvalues this close to the unit circle (in squared modulus) count as unit roots.
+UNIT_ROOT_SLACK = 1e-9
+
+
 def _t(a: FloatArray) -> FloatArray:
     return np.swapaxes(a, -1, -2)
 
@@ -140,6 +179,63 @@ class _Filter:
     P: FloatArray  # (runs, n, n)
     dx: FloatArray  # (runs, k, n)
     dP: FloatArray  # (runs, k, n, n)
+    diffuse: _Diffuse | None = None
+
+
+@dataclass
+class _Diffuse:
+    """The diffuse columns ``A`` of the state (``x = a + A delta``) and the sums that
+    integrate ``delta`` out: ``M = sum E^T S^-1 E``, ``b = sum E^T S^-1 e``, ``E = H A``."""
+
+    A: FloatArray  # (runs, n, d)
+    dA: FloatArray  # (runs, k, n, d)
+    M: FloatArray  # (runs, d, d)
+    b: FloatArray  # (runs, d)
+    dM: FloatArray  # (runs, k, d, d)
+    db: FloatArray  # (runs, k, d)
+
+    @classmethod
+    def start(cls, A0: FloatArray, runs: int, k: int) -> _Diffuse:
+        n, d = A0.shape
+        return cls(
+            np.broadcast_to(A0, (runs, n, d)).copy(),
+            np.zeros((runs, k, n, d)),
+            np.zeros((runs, d, d)),
+            np.zeros((runs, d)),
+            np.zeros((runs, k, d, d)),
+            np.zeros((runs, k, d)),
+        )
+
+    def spent(self) -> bool:
+        """The columns have decayed to nothing: the rest of the log adds nothing to M, b."""
+        return bool(
+            np.abs(self.A).max(initial=0.0) <= DIFFUSE_DECAY
+            and np.abs(self.dA).max(initial=0.0) <= DIFFUSE_DECAY
+        )
+
+    def close(self, loglik: FloatArray, score: FloatArray) -> None:
+        """Add ``-1/2 log|M| + 1/2 b^T M^-1 b`` and its derivative, in place (NaN for runs
+        whose filter broke down)."""
+        finite = np.all(np.isfinite(self.M), axis=(1, 2))
+        M = np.where(finite[:, None, None], self.M, np.eye(self.M.shape[1]))
+        eig = np.linalg.eigvalsh(M)
+        if np.any(eig[:, 0] <= 1e-12 * np.maximum(eig[:, -1], 1e-300)):
+            raise ModelError(
+                "the diffuse start needs every unstable mode of F to show in the measurements "
+                "(the information about the diffuse states is singular); give P0=... (and "
+                "x0=...) instead, or remove the unobserved unstable mode."
+            )
+        Minv = np.linalg.inv(M)
+        c = np.einsum("rij,rj->ri", Minv, self.b)
+        loglik += np.where(
+            finite, -0.5 * np.log(eig).sum(axis=1) + 0.5 * np.einsum("ri,ri->r", self.b, c), np.nan
+        )
+        if score.shape[1]:
+            score += (
+                -0.5 * np.einsum("rij,rkji->rk", Minv, self.dM)
+                + np.einsum("ri,rki->rk", c, self.db)
+                - 0.5 * np.einsum("ri,rkij,rj->rk", c, self.dM, c)
+            )
 
 
 def likelihood_pass(
@@ -180,6 +276,7 @@ def likelihood_pass(
         start.P0.copy(),
         np.zeros((runs, k, model.n_states)),
         start.dP0[:, :k].copy(),
+        None if start.A0 is None else _Diffuse.start(start.A0, runs, k),
     )
     loglik = np.zeros(runs)
     score = np.zeros((runs, k))
@@ -198,15 +295,21 @@ def likelihood_pass(
         state.P = _symmetric(F @ state.P @ F.T + GQG)
         state.dx = state.dx @ F.T
         state.dP = _symmetric(F @ state.dP @ F.T + dGQG)
+        if state.diffuse is not None:
+            state.diffuse.A = F @ state.diffuse.A
+            state.diffuse.dA = F @ state.diffuse.dA
         if (
             time_invariant
             and tolerance > 0
             and step > last_gap
             and step + 1 < N
             and _settled(previous, (state.P, state.dP), tolerance)
+            and (state.diffuse is None or state.diffuse.spent())
         ):
             steady_from = step + 1
             break
+    if state.diffuse is not None:
+        state.diffuse.close(loglik, score)
     if steady_from < N:
         _steady(model, z[:, steady_from:], u[:, steady_from:], state, noise.R, dR, loglik, score)
     loglik -= 0.5 * LOG_2PI * n_observed
@@ -277,8 +380,48 @@ def _measurement_update(
         KHdP = K[:, None] @ _t(dPHt)
         state.dP = state.dP - _t(KHdP) - KHdP + K[:, None] @ dS @ _t(K)[:, None]
         state.dx = state.dx + np.einsum("rknp,rp->rkn", dK, e) + np.einsum("rnp,rkp->rkn", K, de)
+    if state.diffuse is not None:
+        _diffuse_update(
+            state.diffuse,
+            Hk,
+            Sinv,
+            a,
+            K,
+            dS if score.shape[1] else None,
+            dK if score.shape[1] else None,
+            de if score.shape[1] else None,
+        )
     state.x = state.x + np.einsum("rnp,rp->rn", K, e)
     state.P = state.P - K @ _t(PHt)
+
+
+def _diffuse_update(
+    diffuse: _Diffuse,
+    Hk: FloatArray,
+    Sinv: FloatArray,
+    a: FloatArray,
+    K: FloatArray,
+    dS: FloatArray | None,
+    dK: FloatArray | None,
+    de: FloatArray | None,
+) -> None:
+    """One measurement of the diffuse columns: ``E = H A`` into ``M``, ``b`` (and their
+    derivatives), then ``A <- A - K E``, in place (``a = S^-1 e``)."""
+    E = Hk @ diffuse.A  # (runs, p, d)
+    SinvE = Sinv @ E
+    diffuse.M += _t(E) @ SinvE
+    diffuse.b += np.einsum("rpd,rp->rd", E, a)
+    if dS is not None and dK is not None and de is not None:
+        dE = Hk[:, None] @ diffuse.dA  # (runs, k, p, d)
+        cross = _t(dE) @ SinvE[:, None]
+        diffuse.dM += cross + _t(cross) - _t(SinvE)[:, None] @ dS @ SinvE[:, None]
+        diffuse.db += (
+            np.einsum("rkpd,rp->rkd", dE, a)
+            + np.einsum("rpd,rkp->rkd", SinvE, de)
+            - np.einsum("rpd,rkpq,rq->rkd", SinvE, dS, a)
+        )
+        diffuse.dA = diffuse.dA - dK @ E[:, None] - K[:, None] @ dE
+    diffuse.A = diffuse.A - K @ E
 
 
 class _Steady(NamedTuple):

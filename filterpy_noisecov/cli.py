@@ -118,20 +118,19 @@ def _add_option_flags(parser: argparse.ArgumentParser) -> None:
 
     from .estimators._registry import get, methods
 
-    seen: dict[str, list[str]] = {}
+    specs: dict[str, list[tuple[str, Any]]] = {}
     for method in methods():
         for f in dataclasses.fields(get(method).options):
             if "cli" in f.metadata:
-                seen.setdefault(f.name, []).append(method)
-                if len(seen[f.name]) == 1:
-                    spec = f.metadata["cli"]
-                    parser.add_argument(
-                        "--" + f.name.replace("_", "-"),
-                        dest=f.name,
-                        type=_flag_type(spec["type"]),
-                        default=argparse.SUPPRESS,
-                        help=f"{spec['help']} [{method}]",
-                    )
+                specs.setdefault(f.name, []).append((method, f.metadata["cli"]))
+    for name, owners in specs.items():
+        parser.add_argument(
+            "--" + name.replace("_", "-"),
+            dest=name,
+            type=_flag_type(owners[0][1]["type"]),
+            default=argparse.SUPPRESS,
+            help="; ".join(f"{spec['help']} [{method}]" for method, spec in owners),
+        )
 
 
 def _flag_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:

@@ -293,8 +293,11 @@ def test_inputs_are_not_mutated_also_on_failure():
 def test_clear_errors():
     unstable = LinearModel([[1.0]], [[1.0]])
     z = np.cumsum(np.random.default_rng(0).standard_normal(200))
-    with pytest.raises(ModelError, match="P0="):
-        estimate(unstable, z, method="mle", Q0=1.0, R0=1.0)
+    with pytest.raises(ModelError, match="initialization='diffuse'"):
+        estimate(unstable, z, method="mle", initialization="stationary")
+    hidden = LinearModel([[1.0, 0.0], [0.0, 0.5]], [[0.0, 1.0]])
+    with pytest.raises(ModelError, match="every unstable mode of F to show"):
+        log_likelihood(hidden, np.eye(2), 1.0, z)
     stable = LinearModel([[0.5]], [[1.0]])
     with pytest.raises(ModelError, match="drop one of them"):
         estimate(stable, z, method="mle", P0=1.0, initialization="stationary")
@@ -306,3 +309,69 @@ def test_clear_errors():
         estimate(stable, np.full(50, np.nan), method="mle", Q0=1.0, R0=1.0)
     with pytest.raises(DataError, match="infinite"):
         estimate(stable, np.r_[z[:10], np.inf], method="mle", Q0=1.0, R0=1.0)
+
+
+#: Annual flow of the Nile at Aswan, 1871-1970 (10^8 m^3), the series of Durbin & Koopman's
+#: book, whose local-level MLE (exact diffuse start) is sigma2_eps = 15099, sigma2_eta = 1469.1.
+NILE = np.array(
+    [1120, 1160, 963, 1210, 1160, 1160, 813, 1230, 1370, 1140, 995, 935, 1110, 994, 1020, 960,
+     1180, 799, 958, 1140, 1100, 1210, 1150, 1250, 1260, 1220, 1030, 1100, 774, 840, 874, 694,
+     940, 833, 701, 916, 692, 1020, 1050, 969, 831, 726, 456, 824, 702, 1120, 1100, 832, 764,
+     821, 768, 845, 864, 862, 698, 845, 744, 796, 1040, 759, 781, 865, 845, 944, 984, 897, 822,
+     1010, 771, 676, 649, 846, 812, 742, 801, 1040, 860, 874, 848, 890, 744, 749, 838, 1050,
+     918, 986, 797, 923, 975, 815, 1020, 906, 901, 1170, 912, 746, 919, 718, 714, 740],
+    dtype=float,
+)  # fmt: skip
+LOCAL_LEVEL = LinearModel([[1.0]], [[1.0]])
+LOCAL_TREND = LinearModel([[1.0, 1.0], [0.0, 1.0]], [[1.0, 0.0]])
+
+
+@pytest.mark.parametrize("model", [LOCAL_LEVEL, LOCAL_TREND], ids=["level", "trend"])
+def test_diffuse_start_is_the_limit_of_a_wide_prior(model):
+    """log L_diffuse = lim (log L(P0 = kappa I) + d/2 log kappa): the error falls like 1/kappa."""
+    Q = np.diag([1469.1, 20.0][: model.n_noise])
+    d = model.n_states
+    exact = log_likelihood(model, Q, 15099.0, NILE)
+    errors = [
+        log_likelihood(model, Q, 15099.0, NILE, P0=kappa * np.eye(d))
+        + 0.5 * d * np.log(kappa)
+        - exact
+        for kappa in (1e8, 1e10)
+    ]
+    assert abs(errors[1]) < 1e-3 and abs(errors[0] / errors[1] - 100) < 5
+
+
+def test_diffuse_score_equals_central_differences():
+    pq, pr, theta = _noise(
+        LOCAL_TREND, np.diag([1469.1, 20.0]), 15099.0, NoiseStructure(Q="diagonal")
+    )
+    from filterpy_noisecov._likelihood import diffuse_start
+
+    def run(th):
+        kq = pq.n_parameters
+        Q, dQ = pq.evaluate(th[None, :kq])
+        R, dR = pr.evaluate(th[None, kq:])
+        dQf = np.concatenate([dQ, np.zeros((1, 1, 2, 2))], axis=1)
+        dRf = np.concatenate([np.zeros((1, 2, 1, 1)), dR], axis=1)
+        noise = NoiseDerivatives(Q, R, dQf, dRf)
+        start = diffuse_start(LOCAL_TREND, np.zeros((1, 2)), noise)
+        return likelihood_pass(
+            LOCAL_TREND, NILE[None, :, None], np.zeros((1, 100, 0)), start, noise
+        )
+
+    out = run(theta)
+    h = 1e-6
+    numeric = [
+        (run(theta + h * e).log_likelihood[0] - run(theta - h * e).log_likelihood[0]) / (2 * h)
+        for e in np.eye(3)
+    ]
+    np.testing.assert_allclose(out.score[0], numeric, rtol=1e-6, atol=1e-6 * np.abs(numeric).max())
+
+
+def test_nile_local_level_reproduces_the_published_maximum():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Q's standard error is 87 % of it: a ShortLogWarning
+        est = estimate(LOCAL_LEVEL, NILE, method="mle")
+    assert est.options["initialization"] == "diffuse" and est.converged
+    assert est.R[0, 0] == pytest.approx(15099.0, rel=2e-4)
+    assert est.Q[0, 0] == pytest.approx(1469.1, rel=2e-4)

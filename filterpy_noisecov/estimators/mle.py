@@ -38,6 +38,7 @@ from .._likelihood import (
     LikelihoodPass,
     NoiseDerivatives,
     Start,
+    diffuse_start,
     known_start,
     likelihood_pass,
     stationary_start,
@@ -65,7 +66,7 @@ __all__ = [
     "run_mle",
 ]
 
-Initialization = Literal["auto", "stationary", "known"]
+Initialization = Literal["auto", "stationary", "diffuse", "known"]
 
 #: Newton stops when the predicted gain of the log-likelihood per scalar measurement is below this.
 DEFAULT_TOLERANCE = 1e-12
@@ -93,12 +94,15 @@ class MLEOptions(Options):
     P0 : (n, n) array_like, optional
         Covariance of the first state ``x[0|-1]`` around ``x0`` (then
         ``initialization="known"``).
-    initialization : {"auto", "stationary", "known"}, default "auto"
+    initialization : {"auto", "stationary", "diffuse", "known"}, default "auto"
         ``"stationary"``: the first state is drawn from the stationary
         distribution of the model, ``P0 = F P0 F^T + G Q G^T``, which depends
         on ``Q`` itself (statsmodels' default for a stationary model; needs a
-        stable, time-invariant ``F``). ``"known"``: from ``x0``, ``P0``.
-        ``"auto"``: known when ``P0`` is given, stationary otherwise.
+        stable, time-invariant ``F``). ``"diffuse"``: the exact diffuse start
+        of Durbin & Koopman for the modes with ``|lambda| >= 1`` (a flat prior,
+        e.g. the level of a random walk) and the stationary start of the
+        others. ``"known"``: from ``x0``, ``P0``. ``"auto"``: known when ``P0``
+        is given, else stationary for a stable ``F`` and diffuse otherwise.
     max_iterations : int, default 50
         Most Newton iterations.
     tolerance : float, default 1e-12
@@ -114,7 +118,9 @@ class MLEOptions(Options):
     P0: ArrayLike | None = None
     initialization: Initialization = "auto"
     max_iterations: int = cli_option(50, _count_flag, "most Newton iterations (50)")
-    tolerance: float = DEFAULT_TOLERANCE
+    tolerance: float = cli_option(
+        DEFAULT_TOLERANCE, float, "Newton stops below this log-likelihood gain per value (1e-12)"
+    )
     riccati_tolerance: float = RICCATI_TOLERANCE
 
 
@@ -127,11 +133,12 @@ class _Problem:
         z: FloatArray,
         u: FloatArray,
         x0: FloatArray,
-        P0: FloatArray | None,
+        start: tuple[str, FloatArray | None],
         structure: ResolvedStructure,
         riccati_tolerance: float,
     ) -> None:
-        self.model, self.z, self.u, self.x0, self.P0 = model, z, u, x0, P0
+        self.model, self.z, self.u, self.x0 = model, z, u, x0
+        self.initialization, self.P0 = start
         self.structure = structure
         self.param_Q = _log_parametrisation(structure.Q, "Q")
         self.param_R = _log_parametrisation(structure.R, "R")
@@ -213,10 +220,7 @@ class _Problem:
         """One filter pass over the runs ``rows``; ``-inf`` where the model breaks down."""
         self.n_evaluations += 1
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            if self.P0 is None:
-                start = stationary_start(self.model, self.x0[rows], noise)
-            else:
-                start = known_start(self.x0[rows], self.P0, len(rows), self.k)
+            start = first_state(self.initialization, self.model, self.x0[rows], self.P0, noise)
             out = likelihood_pass(
                 self.model,
                 self.z[rows],
@@ -521,27 +525,26 @@ def _starting_point(
             np.broadcast_to(R0, (runs, *R0.shape)),
             "Q0, R0",
         )
-    if model.is_time_varying or missing or spectral_radius(model.F) >= 1.0:
-        why = (
-            "the model is time-varying"
-            if model.is_time_varying
-            else "measurements are missing"
-            if missing
-            else "F is not stable (the K = 0 predictor diverges)"
-        )
+    if model.is_time_varying or missing:
+        why = "the model is time-varying" if model.is_time_varying else "measurements are missing"
         raise ModelError(
             f"method='mle' starts from the correlation method's estimate, which is not available "
             f"here ({why}); give a starting point Q0=..., R0=... (e.g. the filter's current Q, R)."
         )
-    cm_options = make_options(
-        "cm",
-        {"filter_gain": np.zeros((model.n_states, model.n_outputs)), "structure": o.structure},
+    stable = spectral_radius(model.F) < 1.0
+    gain = (
+        {"filter_gain": np.zeros((model.n_states, model.n_outputs))}
+        if stable
+        else {"Q0": np.eye(model.n_noise), "R0": np.eye(model.n_outputs)}
     )
+    cm_options = make_options("cm", {**gain, "structure": o.structure})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the MLE reports on its own answer, not its start
         start = run_cm(model, data, cast(Any, cm_options))
     Q = np.asarray(start.Q).reshape(runs, model.n_noise, model.n_noise)
     R = np.asarray(start.R).reshape(runs, model.n_outputs, model.n_outputs)
+    if not stable:
+        return Q, R, "correlation method (steady-state gain of Q0 = I, R0 = I)"
     return Q, R, "correlation method (K = 0 predictor)"
 
 
@@ -608,7 +611,7 @@ def run_mle(model: LinearModel, data: Data, options: MLEOptions) -> MLEEstimate:
     for name, value in (("max_iterations", o.max_iterations), ("tolerance", o.tolerance)):
         if not (isinstance(value, (int, float)) and value > 0):
             raise ModelError(f"{name} must be a positive number, got {value!r}.")
-    problem = _Problem(model, zb, ub, x0, P0, structure, float(o.riccati_tolerance))
+    problem = _Problem(model, zb, ub, x0, (initialization, P0), structure, o.riccati_tolerance)
     Q0, R0, started_from = _starting_point(model, data, o, batch, bool(np.isnan(zb).any()))
     if not model.is_time_varying:
         require_identifiable(model, problem.param_Q, problem.param_R, Q0[0], R0[0])
@@ -676,6 +679,7 @@ def _maximise(
     fell_back = np.zeros(runs, dtype=bool)
     for _ in range(3):
         _newton(problem, search, step_scale, scale, int(o.max_iterations), o.tolerance, n_scalars)
+        search.fallback |= ~search.converged  # stalled, or out of iterations
         fell_back |= search.fallback
         _quasi_newton(problem, search, int(o.max_iterations))
         if not np.any(_release_zeros(problem, search, scale, n_scalars)):
@@ -686,33 +690,50 @@ def _maximise(
 def _initialization(model: LinearModel, o: MLEOptions) -> tuple[str, FloatArray | None]:
     """Which start of the state the likelihood uses, and ``P0`` when it is known."""
     kind = o.initialization
-    if kind not in ("auto", "stationary", "known"):
-        raise ModelError(f"initialization must be 'auto', 'stationary' or 'known', got {kind!r}.")
-    if kind == "auto":
-        kind = "known" if o.P0 is not None else "stationary"
-    if kind == "known":
+    if kind not in ("auto", "stationary", "diffuse", "known"):
+        raise ModelError(
+            f"initialization must be 'auto', 'stationary', 'diffuse' or 'known', got {kind!r}."
+        )
+    if kind == "known" or (kind == "auto" and o.P0 is not None):
         if o.P0 is None:
             raise ModelError("initialization='known' needs P0 (the covariance of x0).")
-        return kind, as_covariance(o.P0, "P0", model.n_states)
+        return "known", as_covariance(o.P0, "P0", model.n_states)
     if o.P0 is not None:
         raise ModelError(
-            "P0 was given with initialization='stationary', which computes P0 from Q; drop "
-            "one of them."
+            f"P0 was given with initialization={kind!r}, which computes the start from Q; "
+            "drop one of them."
         )
     if model.is_time_varying:
         raise ModelError(
-            "the stationary start needs a time-invariant model; give P0 (and x0) for a "
-            "time-varying one."
+            f"the {'stationary' if kind == 'auto' else kind} start needs a time-invariant model; "
+            "give P0 (and x0) for a time-varying one."
         )
     radius = spectral_radius(model.F)
-    if radius >= 1.0:
+    if kind == "auto":
+        kind = "stationary" if radius < 1.0 else "diffuse"
+    if kind == "stationary" and radius >= 1.0:
         raise ModelError(
             f"the stationary start needs a stable F, but its spectral radius is {radius:.6g} (a "
-            "random walk or an unstable mode has no stationary distribution); give the "
-            "covariance of the first state, P0=... (and x0=...), e.g. a large P0 for an "
-            "unknown start."
+            "random walk or an unstable mode has no stationary distribution); use "
+            "initialization='diffuse' (a flat prior on those modes) or give the covariance of "
+            "the first state, P0=... (and x0=...)."
         )
     return kind, None
+
+
+def first_state(
+    kind: str,
+    model: LinearModel,
+    x0: FloatArray,
+    P0: FloatArray | None,
+    noise: NoiseDerivatives,
+) -> Start:
+    """The distribution of the first state for a start ``kind`` (see :class:`MLEOptions`)."""
+    if kind == "known" and P0 is not None:
+        return known_start(x0, P0, x0.shape[0], noise.n_parameters)
+    if kind == "diffuse":
+        return diffuse_start(model, x0, noise)
+    return stationary_start(model, x0, noise)
 
 
 def _result(
@@ -810,8 +831,8 @@ def _notes(
         )
     if np.any(fell_back):
         notes.append(
-            f"Newton's line search stalled in {int(fell_back.sum())} run(s); they were finished "
-            "by BFGS on the exact score."
+            f"Newton's method stalled or ran out of iterations in {int(fell_back.sum())} run(s); "
+            "they were finished by BFGS on the exact score."
         )
     return tuple(notes)
 
@@ -830,7 +851,8 @@ def log_likelihood(
 
     The prediction-error decomposition of the Kalman filter from ``x0`` (zeros)
     and ``P0``; without ``P0`` the first state is drawn from the stationary
-    distribution (stable, time-invariant ``F``). NaN entries are missing.
+    distribution for a stable ``F``, and the unstable modes are diffuse otherwise
+    (see :class:`MLEOptions`). NaN entries are missing.
 
     Parameters
     ----------
@@ -869,16 +891,14 @@ def log_likelihood(
     ub = np.broadcast_to(u if u.ndim == 3 else u[None], (*zb.shape[:-1], model.n_inputs))
     runs = zb.shape[0]
     x = np.broadcast_to(as_initial_state(model, x0, zb.shape[:1]), (runs, model.n_states))
-    _, P0_arr = _initialization(model, MLEOptions(P0=P0))
+    kind, P0_arr = _initialization(model, MLEOptions(P0=P0))
     noise = NoiseDerivatives(
         np.broadcast_to(Q_arr, (runs, *Q_arr.shape)),
         np.broadcast_to(R_arr, (runs, *R_arr.shape)),
         np.zeros((runs, 0, *Q_arr.shape)),
         np.zeros((runs, 0, *R_arr.shape)),
     )
-    start: Start = (
-        stationary_start(model, x, noise) if P0_arr is None else known_start(x, P0_arr, runs, 0)
-    )
+    start = first_state(kind, model, x, P0_arr, noise)
     out = likelihood_pass(model, zb, np.asarray(ub), start, noise, with_score=False)
     value = batch.pick(out.log_likelihood)
     return float(value) if batch.single else value
