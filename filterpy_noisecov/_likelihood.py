@@ -105,12 +105,19 @@ class LikelihoodPass(NamedTuple):
         Scalar measurements that entered the likelihood.
     steady_from : int
         Sample from which the constant gain was used (``N``: never).
+    information : (runs, k, k) ndarray or None
+        Expected (Fisher) information of the whole log in the steady state,
+        ``N [1/2 tr(S^-1 dS_i S^-1 dS_j) + tr(H^T S^-1 H X_ij)]`` with
+        ``X_ij = Fbar X_ij Fbar^T + F dK_i S dK_j^T F^T`` (the covariance of the
+        state derivatives); None where the filter never became steady or ``n`` is
+        too large for the Kronecker-form Stein solve.
     """
 
     log_likelihood: FloatArray
     score: FloatArray
     n_observed: FloatArray
     steady_from: int
+    information: FloatArray | None = None
 
 
 def known_start(x0: FloatArray, P0: FloatArray, runs: int, k: int) -> Start:
@@ -310,10 +317,15 @@ def likelihood_pass(
             break
     if state.diffuse is not None:
         state.diffuse.close(loglik, score)
+    information = None
     if steady_from < N:
-        _steady(model, z[:, steady_from:], u[:, steady_from:], state, noise.R, dR, loglik, score)
+        gain = _steady(
+            model, z[:, steady_from:], u[:, steady_from:], state, noise.R, dR, loglik, score
+        )
+        if k and model.n_states <= MAX_KRONECKER_STATES:
+            information = N * steady_information(model, gain)
     loglik -= 0.5 * LOG_2PI * n_observed
-    return LikelihoodPass(loglik, score, n_observed, steady_from)
+    return LikelihoodPass(loglik, score, n_observed, steady_from, information)
 
 
 def _process_noise(G: FloatArray, Q: FloatArray, dQ: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -457,9 +469,9 @@ def _steady(
     dR: FloatArray,
     loglik: FloatArray,
     score: FloatArray,
-) -> None:
+) -> _Steady:
     """The rest of the log with the constant gain, in place: vectorised over runs for many
-    short logs, one filter pass and one FFT per run for long ones."""
+    short logs, one filter pass and one FFT per run for long ones. Returns the gain."""
     runs, N, _ = z.shape
     gain = _steady_gain(model, state, R, dR)
     if N < 3 * runs:
@@ -474,6 +486,30 @@ def _steady(
             + 0.5 * np.einsum("rkpq,rqp->rk", SdS @ gain.Sinv[:, None], E0)
             + cross
         )
+    return gain
+
+
+#: Largest state dimension whose steady information is solved in Kronecker form (n^2 unknowns).
+MAX_KRONECKER_STATES = 12
+
+
+def steady_information(model: LinearModel, gain: _Steady) -> FloatArray:
+    """Fisher information per sample of the steady-state innovations model (see
+    :class:`LikelihoodPass`), all runs at once."""
+    runs, k = gain.dS.shape[:2]
+    n = model.n_states
+    SinvdS = gain.Sinv[:, None] @ gain.dS
+    spread = 0.5 * np.einsum("ripq,rjqp->rij", SinvdS, SinvdS)
+    S = np.linalg.inv(gain.Sinv)
+    W = gain.FdK[:, :, None] @ S[:, None, None] @ _t(gain.FdK)[:, None]  # (runs, k, k, n, n)
+    kron = np.einsum("rac,rbd->rabcd", gain.Fbar, gain.Fbar).reshape(runs, n * n, n * n)
+    system = np.eye(n * n) - kron
+    X = np.linalg.solve(system, W.reshape(runs, k * k, n * n).transpose(0, 2, 1))
+    X = X.transpose(0, 2, 1).reshape(runs, k, k, n, n)
+    weight = model.H.T @ gain.Sinv @ model.H  # (runs, n, n)
+    drift = np.einsum("rnm,rijmn->rij", weight, X)
+    info = spread + drift
+    return np.asarray(0.5 * (info + _t(info)))
 
 
 def _steady_steps(
@@ -572,7 +608,7 @@ def decaying_powers(matrix: FloatArray, limit: int) -> FloatArray:
         norms = np.sqrt(np.einsum("tij,tij->t", block, block))
         below = np.flatnonzero(norms < DECAY_TOLERANCE)
         if below.size:
-            return powers[: powers.shape[0] - block.shape[0] + int(below[0])]
+            return powers[: min(limit, powers.shape[0] - block.shape[0] + int(below[0]))]
         top = top @ top
     return powers[:limit]
 

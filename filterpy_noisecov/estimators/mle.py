@@ -51,7 +51,7 @@ from .._threads import blas_limited
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import as_covariance, as_time_series, data_scale
 from .._warnings import warn
-from ..exceptions import ConvergenceWarning, DataError, ModelError
+from ..exceptions import ConvergenceWarning, DataError, ModelError, NoiseCovError
 from ._registry import Data, Estimator, Options, cli_option, documented, make_options, register
 from .cm import run_cm
 from .threeom import require_identifiable
@@ -103,6 +103,12 @@ class MLEOptions(Options):
         e.g. the level of a random walk) and the stationary start of the
         others. ``"known"``: from ``x0``, ``P0``. ``"auto"``: known when ``P0``
         is given, else stationary for a stable ``F`` and diffuse otherwise.
+    start : {"cm", "guess"}, default "cm"
+        ``"cm"``: Newton starts from the correlation method's estimate with
+        the steady-state gain of ``Q0``, ``R0`` (without them: of a first CM
+        pass), which is close to the maximum. ``"guess"``: from ``Q0``, ``R0``
+        themselves (also where CM is not available: missing measurements, a
+        time-varying model).
     max_iterations : int, default 50
         Most Newton iterations.
     tolerance : float, default 1e-12
@@ -117,6 +123,7 @@ class MLEOptions(Options):
 
     P0: ArrayLike | None = None
     initialization: Initialization = "auto"
+    start: Literal["cm", "guess"] = "cm"
     max_iterations: int = cli_option(50, _count_flag, "most Newton iterations (50)")
     tolerance: float = cli_option(
         DEFAULT_TOLERANCE, float, "Newton stops below this log-likelihood gain per value (1e-12)"
@@ -513,39 +520,69 @@ def _variance_scales(model: LinearModel, z: FloatArray, k_q: int, k: int) -> Flo
 def _starting_point(
     model: LinearModel, data: Data, o: MLEOptions, batch: Batch, missing: bool
 ) -> tuple[FloatArray, FloatArray, str]:
-    """``Q``, ``R`` per run to start from: the guesses, or the correlation method's estimate."""
+    """``Q``, ``R`` per run to start from, and where they came from.
+
+    ``start="cm"``: the correlation method with the steady-state gain of ``Q0``,
+    ``R0`` (or, without them, of a first CM pass with K = 0 or, for an unstable
+    ``F``, with the gain of identity guesses; for a batch the gain of the mean
+    first-pass estimate): CM with a good gain is close to efficient, so Newton
+    starts near the maximum. ``start="guess"``, or where CM is not available
+    (missing data, a time-varying model): ``Q0``, ``R0`` themselves.
+    """
     runs = batch.n_runs
     if (o.Q0 is None) != (o.R0 is None):
         raise ModelError("give both Q0 and R0 (a starting point), or neither (start from CM).")
-    if o.Q0 is not None and o.R0 is not None:
-        Q0 = as_covariance(o.Q0, "Q0", model.n_noise)
-        R0 = as_covariance(o.R0, "R0", model.n_outputs)
+    if o.start not in ("cm", "guess"):
+        raise ModelError(f"start must be 'cm' or 'guess', got {o.start!r}.")
+    guessed = o.Q0 is not None and o.R0 is not None
+    if guessed and (o.start == "guess" or model.is_time_varying or missing):
+        Q0 = as_covariance(cast(ArrayLike, o.Q0), "Q0", model.n_noise)
+        R0 = as_covariance(cast(ArrayLike, o.R0), "R0", model.n_outputs)
         return (
             np.broadcast_to(Q0, (runs, *Q0.shape)),
             np.broadcast_to(R0, (runs, *R0.shape)),
             "Q0, R0",
         )
-    if model.is_time_varying or missing:
-        why = "the model is time-varying" if model.is_time_varying else "measurements are missing"
-        raise ModelError(
-            f"method='mle' starts from the correlation method's estimate, which is not available "
-            f"here ({why}); give a starting point Q0=..., R0=... (e.g. the filter's current Q, R)."
+    if model.is_time_varying or missing or o.start == "guess":
+        why = (
+            "start='guess' was asked for"
+            if o.start == "guess"
+            else "the model is time-varying"
+            if model.is_time_varying
+            else "measurements are missing"
         )
+        raise ModelError(
+            f"method='mle' needs a starting point Q0=..., R0=... here ({why}; the correlation "
+            "method's estimate is not available), e.g. the filter's current Q, R."
+        )
+    if guessed:
+        Q, R = _cm_pass(model, data, o, {"Q0": o.Q0, "R0": o.R0}, runs)
+        return Q, R, "correlation method with the steady-state gain of Q0, R0"
     stable = spectral_radius(model.F) < 1.0
-    gain = (
+    first: dict[str, Any] = (
         {"filter_gain": np.zeros((model.n_states, model.n_outputs))}
         if stable
         else {"Q0": np.eye(model.n_noise), "R0": np.eye(model.n_outputs)}
     )
+    Q, R = _cm_pass(model, data, o, first, runs)
+    try:
+        Q, R = _cm_pass(model, data, o, {"Q0": Q.mean(axis=0), "R0": R.mean(axis=0)}, runs)
+    except NoiseCovError:
+        pass  # no usable gain from the first pass: start from it as it is
+    return Q, R, "correlation method, two passes (the second with the gain of the first)"
+
+
+def _cm_pass(
+    model: LinearModel, data: Data, o: MLEOptions, gain: dict[str, Any], runs: int
+) -> tuple[FloatArray, FloatArray]:
+    """One (batched) pass of the correlation method with the given gain or guesses."""
     cm_options = make_options("cm", {**gain, "structure": o.structure})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the MLE reports on its own answer, not its start
         start = run_cm(model, data, cast(Any, cm_options))
     Q = np.asarray(start.Q).reshape(runs, model.n_noise, model.n_noise)
     R = np.asarray(start.R).reshape(runs, model.n_outputs, model.n_outputs)
-    if not stable:
-        return Q, R, "correlation method (steady-state gain of Q0 = I, R0 = I)"
-    return Q, R, "correlation method (K = 0 predictor)"
+    return Q, R
 
 
 def _initial_theta(
