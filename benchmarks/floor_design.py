@@ -40,6 +40,7 @@ from filterpy_noisecov._autocovariance import AutocovarianceMap
 from filterpy_noisecov._identifiability import factored_rank_test
 from filterpy_noisecov._linalg import spectral_radius
 from filterpy_noisecov._model import resolve_noise_structure
+from filterpy_noisecov.estimators._design import lag_zero_block
 
 N_SAMPLES = 10_000
 
@@ -121,7 +122,9 @@ def _case(
         columns, bounds = mapping.stacked(resolved.Q.basis, resolved.R.basis)
         design_seconds = time.perf_counter() - t0
         t0 = time.perf_counter()
-        factored_rank_test(columns.T, resolved.names, 1e-9, bounds)
+        factored_rank_test(
+            columns.T, resolved.names, 1e-9, bounds, symmetric_block=lag_zero_block(p)
+        )
         factor_seconds = time.perf_counter() - t0
         old_seconds = None
         if old:

@@ -17,6 +17,7 @@ null space, and every suggested fix is a structure that passed the same test.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -32,14 +33,19 @@ from ._result import IdentifiabilityReport
 
 __all__ = [
     "CHOLESKY_QR_MAX_CONDITION",
+    "CONDITION_BOUND_MARGIN",
     "MAX_DIRECTIONS_SHOWN",
+    "DeferredSpectrumReport",
     "Hint",
     "ScaledQR",
     "Vocabulary",
     "candidate_fixes",
+    "condition_bound",
     "counting_bound",
     "describe_unidentifiable",
     "factored_rank_test",
+    "merged_rows",
+    "n_merged_rows",
     "rank_test",
 ]
 
@@ -78,23 +84,44 @@ class ScaledQR:
     q: FloatArray | None = None
     correction: FloatArray | None = None
     reflectors: tuple[FloatArray, FloatArray] | None = None
+    #: ``p`` when the first ``p * p`` rows are a symmetric block factored merged (see
+    #: :func:`merged_rows`); 0 when every row was factored as it is.
+    symmetric_block: int = 0
 
     @classmethod
-    def of(cls, matrix: FloatArray, norms: FloatArray, *, householder: bool = False) -> ScaledQR:
-        """Factor ``matrix / norms`` (needs at least as many rows as columns)."""
-        scaled = np.asfortranarray(matrix / norms)
+    def of(
+        cls,
+        matrix: FloatArray,
+        norms: FloatArray,
+        *,
+        householder: bool = False,
+        symmetric_block: int = 0,
+    ) -> ScaledQR:
+        """Factor ``matrix / norms`` (needs at least as many rows as columns, merged).
+
+        ``symmetric_block = p`` factors the rows of the leading symmetric ``p x p``
+        block merged in pairs (:func:`merged_rows`): the same least squares on
+        ``p (p - 1) / 2`` fewer rows.
+        """
+        scaled = _scaled_rows(matrix, norms, symmetric_block)
         if not householder:
-            factor = _cholesky_qr2(scaled, norms)
+            factor = _cholesky_qr2(scaled, norms, symmetric_block)
             if factor is not None:
                 return factor
-            scaled = np.asfortranarray(matrix / norms)  # CholeskyQR2 overwrote it
+            scaled = _scaled_rows(matrix, norms, symmetric_block)  # CholeskyQR2 overwrote it
         (qr, tau), _ = scipy.linalg.qr(scaled, mode="raw", overwrite_a=True, check_finite=False)
         k = qr.shape[1]
-        return cls(np.triu(qr[:k]), np.asarray(norms), reflectors=(np.asarray(qr), tau))
+        return cls(
+            np.triu(qr[:k]),
+            np.asarray(norms),
+            reflectors=(np.asarray(qr), tau),
+            symmetric_block=symmetric_block,
+        )
 
     def solve(self, rhs: FloatArray) -> FloatArray:
         """Least-squares ``theta`` (unscaled) of each row of a ``(n_runs, n_rows)`` array."""
         k = self.r.shape[0]
+        rhs = merged_rows(rhs, self.symmetric_block)
         if self.q is not None and self.correction is not None:
             qtb = scipy.linalg.solve_triangular(
                 self.correction, self.q.T @ rhs.T, trans="T", check_finite=False
@@ -113,7 +140,66 @@ class ScaledQR:
         return np.asarray(theta.T / self.norms)
 
 
-def _cholesky_qr2(scaled: FloatArray, norms: FloatArray) -> ScaledQR | None:
+def n_merged_rows(n_rows: int, symmetric_block: int) -> int:
+    """Rows left after :func:`merged_rows` merges the pairs of a symmetric ``p x p`` block."""
+    p = symmetric_block
+    return n_rows - p * (p - 1) // 2
+
+
+def _pair_weights(p: int) -> FloatArray:
+    """Weights of the merged rows ``(i, i..p-1)`` of a symmetric block: the sum of a row
+    and its twin times ``1/2`` on the diagonal (the row itself, exactly) and ``1/sqrt 2``
+    off it, so the merging operator has orthonormal rows."""
+    weights = np.full(p, np.sqrt(0.5))
+    weights[0] = 0.5
+    return weights
+
+
+def merged_rows(rhs: FloatArray, symmetric_block: int) -> FloatArray:
+    """Right-hand sides ``(n_runs, n_rows)`` with the symmetric block's pairs merged.
+
+    The first ``p * p`` entries (``p = symmetric_block``) are a symmetric ``p x p``
+    block in C order: entry ``(i, j)``, ``i < j``, and its twin ``(j, i)`` become one
+    entry ``(b_ij + b_ji) / sqrt 2`` and ``(i, i)`` stays; the order is that of
+    ``numpy.triu_indices(p)``, then the other entries unchanged. When the design's
+    rows are merged the same way (their pairs are equal rows ``a``, merged to
+    ``sqrt 2 a``), the normal equations, hence the least-squares solution, are those
+    of the unmerged problem: the merging is a projection with orthonormal rows onto
+    a subspace that holds every column of the design.
+    """
+    p = symmetric_block
+    if p == 0:
+        return rhs
+    block = rhs[:, : p * p].reshape(len(rhs), p, p)
+    upper = np.triu_indices(p)
+    weights = np.where(upper[0] == upper[1], 0.5, np.sqrt(0.5))
+    pairs = (block + np.swapaxes(block, 1, 2))[:, upper[0], upper[1]] * weights
+    return np.concatenate([pairs, rhs[:, p * p :]], axis=1)
+
+
+def _scaled_rows(matrix: FloatArray, norms: FloatArray, symmetric_block: int) -> FloatArray:
+    """``matrix / norms`` in Fortran order, the symmetric block's pairs of rows merged as
+    in :func:`merged_rows` (one row ``i`` of the block at a time: no full-size temporary)."""
+    p = symmetric_block
+    if p == 0:
+        return np.asfortranarray(matrix / norms)
+    n_rows, k = matrix.shape
+    scaled = np.empty((n_merged_rows(n_rows, p), k), order="F")
+    weights, start = _pair_weights(p), 0
+    for i in range(p):
+        out = scaled[start : start + p - i]
+        # rows (i, i..p-1) are contiguous, their twins (i..p-1, i) every p-th row
+        np.add(matrix[i * p + i : (i + 1) * p], matrix[i * p + i : p * p : p], out=out)
+        np.multiply(out, weights[: p - i, None], out=out)
+        np.divide(out, norms, out=out)
+        start += p - i
+    np.divide(matrix[p * p :], norms, out=scaled[start:])
+    return scaled
+
+
+def _cholesky_qr2(
+    scaled: FloatArray, norms: FloatArray, symmetric_block: int = 0
+) -> ScaledQR | None:
     """CholeskyQR2 of a Fortran-ordered tall matrix (overwritten by ``Q``), or None when
     the matrix is too ill-conditioned for it."""
     blas, lapack = scipy.linalg.blas, scipy.linalg.lapack
@@ -128,7 +214,13 @@ def _cholesky_qr2(scaled: FloatArray, norms: FloatArray) -> ScaledQR | None:
     if info != 0:  # pragma: no cover - Q1 is orthonormal to ~cond^2 eps here
         return None
     r = blas.dtrmm(1.0, r2, r1, lower=0)  # R2 R1; Q = Q1 R2^-1 is applied, never formed
-    return ScaledQR(np.asarray(r), np.asarray(norms), q=np.asarray(q), correction=np.asarray(r2))
+    return ScaledQR(
+        np.asarray(r),
+        np.asarray(norms),
+        q=np.asarray(q),
+        correction=np.asarray(r2),
+        symmetric_block=symmetric_block,
+    )
 
 
 def rank_test(
@@ -161,23 +253,39 @@ def factored_rank_test(
     names: tuple[str, ...],
     rtol: float,
     column_bounds: FloatArray | None = None,
+    *,
+    symmetric_block: int = 0,
 ) -> tuple[IdentifiabilityReport, ScaledQR | None]:
     """:func:`rank_test` and, for a full-rank design, the QR it was decided with.
 
     A tall design with no negligible column is factored once (``A / norms = Q R``)
     and its singular values are those of ``R``; only a rank-deficient one is
     decomposed by the SVD of the scaled design itself, for its null space.
+    ``symmetric_block = p`` says the first ``p * p`` rows are a symmetric block in
+    C order (the lag-0 autocovariance): its pairs of equal rows are factored merged
+    (:func:`merged_rows`), which changes neither ``R^T R`` nor the solution.
+
+    When a cheap upper bound on the condition number of ``R``
+    (:func:`condition_bound`) already settles both decisions the singular values
+    would make (the factorisation is in its trusted range, and no singular value is
+    below ``rtol`` times the largest), the report computes its singular values only
+    when they are first read, from the same ``R`` and by the same routine.
     """
     k = matrix.shape[1]
     norms = np.linalg.norm(matrix, axis=0)
     bounds = norms if column_bounds is None else np.maximum(column_bounds, norms)
     negligible = norms <= rtol * bounds
     negligible |= norms == 0.0
-    if k and not np.any(negligible) and matrix.shape[0] >= k:
-        factor = ScaledQR.of(matrix, norms)
+    tall = n_merged_rows(matrix.shape[0], symmetric_block) >= k
+    if k and not np.any(negligible) and tall:
+        factor = ScaledQR.of(matrix, norms, symmetric_block=symmetric_block)
+        limit = 1.0 / rtol if factor.q is None else min(1.0 / rtol, CHOLESKY_QR_MAX_CONDITION)
+        if CONDITION_BOUND_MARGIN * condition_bound(factor.r) < limit:
+            return DeferredSpectrumReport.of(factor.r, names, rtol), factor
         sing = _singular_values(factor.r)
         if factor.q is not None and not sing[0] <= CHOLESKY_QR_MAX_CONDITION * sing[-1]:
-            factor = ScaledQR.of(matrix, norms, householder=True)  # past CholeskyQR2's range
+            # past CholeskyQR2's range
+            factor = ScaledQR.of(matrix, norms, householder=True, symmetric_block=symmetric_block)
             sing = _singular_values(factor.r)
         top = float(sing[0])
         if top > 0 and np.all(sing > rtol * top):
@@ -194,6 +302,97 @@ def factored_rank_test(
             )
             return report, factor
     return _svd_rank_test(matrix, names, rtol, norms, negligible), None
+
+
+#: A condition bound settles the rank test only this far inside the thresholds, so that
+#: the singular values, computed later, certainly make the same decisions (their
+#: rounding errors and those of the bound are orders of magnitude smaller).
+CONDITION_BOUND_MARGIN = 2.0
+
+
+def condition_bound(r: FloatArray) -> float:
+    """An upper bound on the 2-norm condition number of a triangular matrix (``inf``
+    when it is singular): ``||X||_2 <= min(||X||_F, sqrt(||X||_1 ||X||_inf))`` for
+    ``X = R`` and ``X = R^-1`` (one triangular inverse, ``k^3 / 3`` flops against
+    the SVD's ``8 k^3 / 3``, most of those in memory-bound matrix-vector products)."""
+    inverse, info = scipy.linalg.lapack.dtrtri(r, lower=0)
+    if info != 0:
+        return float("inf")
+    with np.errstate(all="ignore"):
+        bound = _norm_bound(r) * _norm_bound(inverse)
+    return bound if np.isfinite(bound) else float("inf")
+
+
+def _norm_bound(x: FloatArray) -> float:
+    """``min(||x||_F, sqrt(||x||_1 ||x||_inf)) >= ||x||_2``."""
+    magnitude = np.abs(x)
+    one, inf = magnitude.sum(axis=0).max(), magnitude.sum(axis=1).max()
+    return float(min(np.linalg.norm(x), np.sqrt(one * inf)))
+
+
+class DeferredSpectrumReport(IdentifiabilityReport):
+    """An identifiable :class:`IdentifiabilityReport` whose singular values (and
+    condition number) are computed from the triangular factor when first read.
+
+    The estimators never read them; the SVD of a ``k x k`` factor costs more than
+    the QR itself for thousands of parameters. Read, copied or pickled, the report
+    is indistinguishable from one computed eagerly (pickling stores the plain
+    report); it keeps the factor only until then.
+    """
+
+    #: The triangular factor until the singular values are computed, then they.
+    _spectrum: FloatArray
+    _computed: bool
+
+    @classmethod
+    def of(cls, r: FloatArray, names: tuple[str, ...], rtol: float) -> DeferredSpectrumReport:
+        """The report of a full-rank design with triangular factor ``r``."""
+        k = r.shape[0]
+        report = cls.__new__(cls)
+        fields = {
+            "identifiable": True,
+            "rank": k,
+            "n_parameters": k,
+            "parameter_names": names,
+            "null_space": np.zeros((k, 0)),
+            "rtol": rtol,
+            "negligible": (),
+            "_spectrum": r,
+            "_computed": False,
+        }
+        for name, value in fields.items():
+            object.__setattr__(report, name, value)  # frozen: the dataclass way
+        return report
+
+    @property
+    def singular_values(self) -> FloatArray:
+        """Singular values of the column-scaled design, largest first."""
+        if not self._computed:  # the factor is no longer needed after this: it is let go
+            object.__setattr__(self, "_spectrum", _singular_values(self._spectrum))
+            object.__setattr__(self, "_computed", True)
+        return self._spectrum
+
+    @singular_values.setter
+    def singular_values(self, value: FloatArray) -> None:
+        # Only the dataclass __init__ (dataclasses.replace) sets it, via object.__setattr__.
+        object.__setattr__(self, "_spectrum", value)
+        object.__setattr__(self, "_computed", True)
+
+    @property
+    def condition_number(self) -> float:
+        """Largest over smallest singular value."""
+        sing = self.singular_values
+        top = float(sing[0])
+        return float(top / sing[-1])  # as the eager report computes it
+
+    @condition_number.setter
+    def condition_number(self, value: float) -> None:
+        pass  # it follows from the singular values
+
+    def __reduce__(self) -> tuple[type[IdentifiabilityReport], tuple[object, ...]]:
+        """Pickled (and copied) as the plain report, singular values computed."""
+        values = tuple(getattr(self, f.name) for f in dataclasses.fields(IdentifiabilityReport))
+        return IdentifiabilityReport, values
 
 
 def _singular_values(r: FloatArray) -> FloatArray:

@@ -43,6 +43,7 @@ __all__ = [
     "default_n_lags",
     "identifiability_report",
     "identifiable_design",
+    "lag_zero_block",
     "observability_index",
     "unidentifiable_error",
 ]
@@ -152,7 +153,8 @@ class CMDesign:
     n_lags: int
     identifiability: IdentifiabilityReport
     model: LinearModel
-    #: QR of the column-scaled matrix from the rank test (None when it was not full rank).
+    #: QR of the column-scaled matrix from the rank test (None when it was not full rank),
+    #: of its rows with lag 0's duplicates merged (``factor.solve`` takes full-layout rows).
     factor: ScaledQR | None = None
 
 
@@ -164,6 +166,16 @@ def identifiability_report(
 ) -> IdentifiabilityReport:
     """Rank test of a design matrix (see :func:`filterpy_noisecov._identifiability.rank_test`)."""
     return rank_test(matrix, names, rtol, column_bounds)
+
+
+def lag_zero_block(n_outputs: int) -> int:
+    """The ``symmetric_block`` of a CM design for :func:`factored_rank_test`.
+
+    Its first ``p * p`` rows, lag 0, are a symmetric matrix, so rows ``(i, j)`` and
+    ``(j, i)`` are equal and the QR factors them merged (``p (p - 1) / 2`` rows
+    fewer, the same least squares); with one output there is nothing to merge.
+    """
+    return n_outputs if n_outputs >= 2 else 0
 
 
 def cm_design(
@@ -178,7 +190,7 @@ def cm_design(
 
     The columns are computed straight into one ``(k, rows)`` array (the design
     is its transpose, no copy), and the QR the rank test factors is kept for
-    the least squares.
+    the least squares (with lag 0's duplicate rows merged, :func:`lag_zero_block`).
     """
     mapping = AutocovarianceMap(model, filter_gain, n_lags)
     columns, column_bounds = mapping.stacked(structure.Q.basis, structure.R.basis)
@@ -186,7 +198,9 @@ def cm_design(
     matrix = columns.T
     p = model.n_outputs
     offset = (offsets[0] + offsets[1]).reshape(n_lags, p, p)
-    report, factor = factored_rank_test(matrix, structure.names, rank_rtol, column_bounds)
+    report, factor = factored_rank_test(
+        matrix, structure.names, rank_rtol, column_bounds, symmetric_block=lag_zero_block(p)
+    )
     return CMDesign(matrix, offset, structure, filter_gain, n_lags, report, model, factor)
 
 
