@@ -500,6 +500,9 @@ class MLEEstimate(NoiseCovEstimate):
         Newton iterations.
     at_zero : (k,) or (n_runs, k) bool ndarray
         Entries whose maximum is at zero (on the boundary, reached exactly).
+    variances : (k,) bool ndarray
+        Entries that are variances (diagonal entries, coefficients of PSD basis
+        matrices): positive, with log-scale intervals.
     information : (k, k) or (n_runs, k, k) ndarray
         Observed information (negative Hessian of the log-likelihood) in the entries.
     n_observed : int or (n_runs,) ndarray
@@ -514,6 +517,7 @@ class MLEEstimate(NoiseCovEstimate):
     converged: Any
     iterations: Any
     at_zero: BoolArray
+    variances: BoolArray
     information: FloatArray
     n_observed: Any
     n_evaluations: int
@@ -525,13 +529,21 @@ class MLEEstimate(NoiseCovEstimate):
         "converged",
         "iterations",
         "at_zero",
+        "variances",
         "information",
         "n_observed",
     )
 
-    def confidence_intervals(self, level: float = 0.95) -> tuple[FloatArray, FloatArray]:
-        """Wald intervals of ``entries`` at ``level``: two-sided, except for an entry at zero,
-        whose interval is ``[0, z_level * se]`` (one-sided: the estimate cannot go below zero).
+    def confidence_intervals(
+        self, level: float = 0.95, *, scale: str = "log"
+    ) -> tuple[FloatArray, FloatArray]:
+        """Wald intervals of ``entries`` at ``level`` from the observed information.
+
+        ``scale="log"`` (default): a variance (see :attr:`variances`) gets the
+        interval ``v exp(+-z se / v)`` of its logarithm, which stays positive and
+        covers better in short logs, where a variance's sampling distribution is
+        skewed; other entries ``+-z se``. ``scale="linear"``: ``+-z se`` for all.
+        An entry at zero gets the one-sided ``[0, z_level se]`` either way.
 
         Returns
         -------
@@ -539,11 +551,19 @@ class MLEEstimate(NoiseCovEstimate):
         """
         if not 0.0 < float(level) < 1.0:
             raise ValueError(f"level must lie strictly between 0 and 1, got {level!r}.")
+        if scale not in ("log", "linear"):
+            raise ValueError(f"scale must be 'log' or 'linear', got {scale!r}.")
         se = self.standard_errors
-        two_sided = float(ndtri(0.5 + 0.5 * level))
-        one_sided = float(ndtri(level))
-        lower = np.where(self.at_zero, 0.0, self.entries - two_sided * se)
-        upper = np.where(self.at_zero, one_sided * se, self.entries + two_sided * se)
+        z = float(ndtri(0.5 + 0.5 * level))
+        lower, upper = self.entries - z * se, self.entries + z * se
+        if scale == "log":
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                spread = np.exp(z * se / self.entries)
+            logs = self.variances & (self.entries > 0)
+            lower = np.where(logs, self.entries / spread, lower)
+            upper = np.where(logs, self.entries * spread, upper)
+        lower = np.where(self.at_zero, 0.0, lower)
+        upper = np.where(self.at_zero, float(ndtri(level)) * se, upper)
         return np.asarray(lower), np.asarray(upper)
 
     def _extra_lines(self) -> list[str]:

@@ -269,6 +269,21 @@ class _Search:
     converged: BoolArray  # (runs,)
     iterations: np.ndarray[Any, np.dtype[np.int64]]
     fallback: BoolArray  # (runs,): finished by the quasi-Newton fallback
+    fisher: FloatArray  # (runs, k, k): steady-state expected information (NaN: unknown)
+
+    def accept(
+        self,
+        rows: np.ndarray[Any, np.dtype[np.intp]],
+        out: LikelihoodPass,
+        theta: FloatArray,
+        keep: BoolArray,
+    ) -> None:
+        """Move the runs ``rows[keep]`` to ``theta[keep]`` with what ``out`` says there."""
+        take = rows[keep]
+        self.theta[take] = theta[keep]
+        self.loglik[take] = out.log_likelihood[keep]
+        self.score[take] = np.where(self.at_zero[take], 0.0, out.score[keep])
+        self.fisher[take] = np.nan if out.information is None else out.information[keep]
 
 
 def _difference_steps(theta: FloatArray, problem: _Problem, scale: FloatArray) -> FloatArray:
@@ -312,6 +327,29 @@ def _newton_direction(hess: FloatArray, score: FloatArray, free: BoolArray) -> F
     return np.where(free, step, 0.0)
 
 
+#: Fisher scoring (no Hessian differences) while it promises a gain above this log-likelihood.
+FISHER_GAIN = 1.0
+
+
+def _fisher_steps(
+    fisher: FloatArray, score: FloatArray, free: BoolArray
+) -> tuple[FloatArray, BoolArray]:
+    """Fisher-scoring steps ``I^-1 g`` and the runs far enough from the maximum to take them
+    (a known, positive definite information and a predicted gain above :data:`FISHER_GAIN`);
+    near the maximum Newton's quadratic convergence needs the observed Hessian."""
+    k = score.shape[1]
+    known = np.all(np.isfinite(fisher), axis=(1, 2))
+    pair = free[:, :, None] & free[:, None, :]
+    info = np.where(pair & known[:, None, None], fisher, np.eye(k))
+    w, v = np.linalg.eigh(info)
+    ok = known & (w[:, 0] > 1e-12 * np.abs(w[:, -1]))
+    g = np.where(free, score, 0.0)
+    step = np.einsum("rij,rj->ri", v, np.einsum("rji,rj->ri", v, g) / np.where(ok[:, None], w, 1.0))
+    step = np.where(ok[:, None] & free, step, 0.0)
+    far = ok & (0.5 * np.einsum("rk,rk->r", step, score) > FISHER_GAIN)
+    return step, far
+
+
 def _newton(
     problem: _Problem,
     search: _Search,
@@ -328,10 +366,15 @@ def _newton(
             return
         theta, score = search.theta[active], search.score[active]
         free = ~search.at_zero[active]
-        hess = _hessian(problem, theta, score, active, free, scale[active])
-        step = _newton_direction(hess, score, free)
+        step, far = _fisher_steps(search.fisher[active], score, free)
+        near = np.flatnonzero(~far)
+        if near.size:
+            hess = _hessian(
+                problem, theta[near], score[near], active[near], free[near], scale[active[near]]
+            )
+            step[near] = _newton_direction(hess, score[near], free[near])
         gain = 0.5 * np.einsum("rk,rk->r", step, score)
-        done = gain <= tolerance * n_scalars[active]
+        done = ~far & (gain <= tolerance * n_scalars[active])
         search.converged[active[done]] = True
         search.iterations[active] += 1
         moving = ~done
@@ -374,6 +417,7 @@ def _to_zero(
             score = out.score[falls]
             score[:, j] = 0.0
             search.score[hit] = score
+            search.fisher[hit] = np.nan  # that pass was in the variance, not its logarithm
             step[runs[falls]] = 0.0
 
 
@@ -395,10 +439,7 @@ def _line_search(
             out.log_likelihood
             >= search.loglik[rows[pending]] + 1e-4 * length[pending] * gain[pending]
         )
-        take = rows[pending[ok]]
-        search.theta[take] = trial[ok]
-        search.loglik[take] = out.log_likelihood[ok]
-        search.score[take] = np.where(search.at_zero[take], 0.0, out.score[ok])
+        search.accept(rows[pending], out, trial, ok)
         pending = pending[~ok]
         if pending.size == 0:
             return
@@ -497,7 +538,7 @@ def _release_zeros(
     if np.any(again):
         idx = np.flatnonzero(again)
         fresh = problem.evaluate(search.theta[idx], idx)
-        search.loglik[idx], search.score[idx] = fresh.log_likelihood, fresh.score
+        search.accept(idx, fresh, search.theta[idx], np.ones(idx.size, dtype=bool))
         search.converged[idx] = False
         search.fallback[idx] = False
     return again
@@ -711,6 +752,9 @@ def _maximise(
         np.zeros(runs, dtype=bool),
         np.zeros(runs, dtype=np.int64),
         ~np.isfinite(first.log_likelihood),
+        np.full((runs, problem.k, problem.k), np.nan)
+        if first.information is None
+        else first.information.copy(),
     )
     step_scale = np.where(problem.is_log, 1.0, np.sqrt(scale))
     fell_back = np.zeros(runs, dtype=bool)
@@ -836,6 +880,7 @@ def _result(
         converged=pick(search.converged),
         iterations=pick(search.iterations),
         at_zero=pick(search.at_zero),
+        variances=problem.is_log.copy(),
         information=pick(uncertainty.information),
         n_observed=pick(n_scalars.astype(np.int64)),
         n_evaluations=problem.n_evaluations,
