@@ -6,6 +6,8 @@ These take a :class:`~filterpy_noisecov.LinearModel`, so they live above
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -63,11 +65,20 @@ def closed_loop_matrix(model: LinearModel, filter_gain: FloatArray) -> FloatArra
     return np.asarray(model.F @ (np.eye(model.n_states) - filter_gain @ model.H))
 
 
-def check_filter_gain(model: LinearModel, filter_gain: ArrayLike) -> FloatArray:
-    """Validate a filter-form gain's shape and the stability of ``F - K_p H``."""
+def check_filter_gain(
+    model: LinearModel,
+    filter_gain: ArrayLike,
+    *,
+    radius: Callable[[FloatArray], float] | None = None,
+) -> FloatArray:
+    """Validate a filter-form gain's shape and the stability of ``F - K_p H``.
+
+    ``radius`` computes ``rho(F - K_p H)`` of the checked gain (default: from
+    scratch); callers that remember it per gain pass their own.
+    """
     model.require_time_invariant("a fixed-gain innovation filter")
     L = as_matrix(filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True)
-    rho = spectral_radius(closed_loop_matrix(model, L))
+    rho = spectral_radius(closed_loop_matrix(model, L)) if radius is None else radius(L)
     if rho >= 1.0:
         if not np.any(L):
             raise UnstableFilterError(

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._arguments import check_filter_gain, closed_loop_matrix
-from ._filters import innovation_filter
+from ._filters import InnovationFilter, innovation_filter
 from ._innovations import chunk_length
 from ._linalg import FloatArray, SchurForm, power_stack, spectral_norms
 from ._model import LinearModel
@@ -133,6 +133,8 @@ def streamed_autocovariance(
     x0: FloatArray,
     n_lags: int,
     burn_in: int,
+    *,
+    kernel: InnovationFilter | None = None,
 ) -> FloatArray:
     """Sample autocovariances of the innovations without holding them all in memory.
 
@@ -140,10 +142,13 @@ def streamed_autocovariance(
     lagged products are accumulated with the last ``n_lags - 1`` innovations of
     the previous chunk, so the working memory is ``O(chunk * n)`` on top of the
     data. Equal to ``lagged_products(innovations[burn_in:], n_lags)``.
+    ``kernel`` is the model's :func:`innovation_filter` for this gain when the
+    caller already has it.
     """
     n_samples = z.shape[-2]
     lead = z.shape[:-2]
-    kernel = innovation_filter(model, filter_gain)
+    if kernel is None:
+        kernel = innovation_filter(model, filter_gain)
     chunk = chunk_length(kernel, z)
     p = model.n_outputs
     sums = np.zeros((*lead, n_lags, p, p))

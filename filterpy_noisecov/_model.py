@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal, Union
@@ -340,7 +341,11 @@ class CovarianceStructure:
     def matrix(self, theta: FloatArray) -> FloatArray:
         """Evaluate ``M(theta)`` for ``theta`` of shape ``(..., k)``."""
         theta = np.asarray(theta, dtype=np.float64)
-        return np.asarray(self.offset + np.tensordot(theta, self.basis, axes=(-1, 0)))
+        k, m = self.basis.shape[0], self.basis.shape[-1]
+        # np.tensordot's own reshape-and-dot, without its per-call bookkeeping (hot path)
+        lead = theta.shape[:-1]
+        flat = np.dot(theta.reshape(math.prod(lead), k), self.basis.reshape(k, m * m))
+        return np.asarray(self.offset + flat.reshape(*lead, m, m))
 
     def parameters(self, matrix: FloatArray) -> FloatArray:
         """Least-squares ``theta`` with ``M(theta)`` closest to ``matrix`` (``(..., m, m)``)."""

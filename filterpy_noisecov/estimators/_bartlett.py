@@ -3,6 +3,8 @@ autocovariances (the standard errors of the correlation method)."""
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from .._autocovariance import AutocovarianceMap
@@ -13,7 +15,9 @@ __all__ = [
     "BARTLETT_DECAY",
     "BARTLETT_MAX_TAIL",
     "BARTLETT_MAX_WORK",
+    "BartlettBasis",
     "bartlett_parameter_covariance",
+    "bartlett_reach",
     "bartlett_work",
 ]
 
@@ -30,6 +34,61 @@ def bartlett_work(n_lags: int, n_outputs: int, tail: int) -> float:
     return float(n_lags**2 * n_outputs**4 * (2 * tail + 1))
 
 
+def bartlett_reach(n_lags: int, tail: int) -> int:
+    """Lags of the model autocovariance that Bartlett's sums read: ``0 .. tail + n_lags``."""
+    return tail + n_lags + 1
+
+
+class BartlettBasis:
+    """Bartlett's formula on the basis of ``(Q, R)`` for one model, gain, ``n_lags`` and
+    ``tail``: what every estimate of that problem shares, each piece built on first use.
+
+    Bartlett's formula is bilinear in the autocovariance ``C = sum_i w_i C_i`` of the
+    symmetric basis matrices ``i`` of ``Q`` and ``R``, so an estimate only weighs
+    :attr:`autocovariances` (or :attr:`pairs`) by its own coordinates ``w``.
+    """
+
+    def __init__(self, model: LinearModel, filter_gain: FloatArray, n_lags: int, tail: int) -> None:
+        self.model = model
+        self.filter_gain = filter_gain
+        self.n_lags = n_lags
+        self.tail = tail
+        g, p = model.n_noise, model.n_outputs
+        self.n_basis = (g * (g + 1) + p * (p + 1)) // 2
+
+    @cached_property
+    def mapping(self) -> AutocovarianceMap:
+        """The autocovariance map with the lags the sums read."""
+        return AutocovarianceMap(
+            self.model, self.filter_gain, bartlett_reach(self.n_lags, self.tail)
+        )
+
+    @cached_property
+    def autocovariances(self) -> FloatArray:
+        """Two-sided model autocovariances of each basis matrix,
+        ``(n_basis, 2 reach + 1, p, p)``."""
+        basis_q, _ = symmetric_basis(self.model.n_noise)
+        basis_r, _ = symmetric_basis(self.model.n_outputs)
+        C_q, C_r = self.mapping(basis_q, basis_r)
+        return _frozen(_two_sided(np.concatenate([C_q, C_r], axis=0)))
+
+    @cached_property
+    def pairs(self) -> FloatArray:
+        """Bartlett's sums of each ordered pair of basis matrices,
+        ``(n_basis, n_basis, n_lags p^2, n_lags p^2)``."""
+        ext, n = self.autocovariances, self.n_basis
+        left, right = np.divmod(np.arange(n * n), n)
+        pairs = _bartlett_sums(ext[left], ext[right], self.n_lags, self.tail)
+        return _frozen(pairs.reshape(n, n, *pairs.shape[1:]))
+
+    def nbytes(self) -> int:
+        """Memory of the largest piece (to decide whether keeping it is worth it)."""
+        p = self.model.n_outputs
+        rows = self.n_lags * p * p
+        ext = self.n_basis * (2 * bartlett_reach(self.n_lags, self.tail) - 1) * p * p
+        return 8 * max(ext, self.n_basis**2 * rows * rows)
+
+
 def bartlett_parameter_covariance(
     model: LinearModel,
     filter_gain: FloatArray,
@@ -39,6 +98,9 @@ def bartlett_parameter_covariance(
     theta: FloatArray,
     n_used: int,
     tail: int,
+    *,
+    basis: BartlettBasis | None = None,
+    pinv: FloatArray | None = None,
 ) -> FloatArray:
     """Asymptotic covariance of the CM parameters, one ``(k, k)`` matrix per run.
 
@@ -54,36 +116,34 @@ def bartlett_parameter_covariance(
     ----------
     theta : (n_runs, k) array
         Estimates, in the structure's linear coordinates.
+    basis : BartlettBasis, optional
+        The shared pieces of this problem, when the caller keeps them: every run
+        is then weighed from them (equal to the direct evaluation up to round-off).
+        Without it, runs fewer than the basis matrices are evaluated directly.
+    pinv : (k, rows) array, optional
+        ``np.linalg.pinv(design)``, when the caller keeps it.
     """
-    g, p = model.n_noise, model.n_outputs
-    reach = tail + n_lags
-    mapping = AutocovarianceMap(model, filter_gain, reach + 1)
+    given = basis is not None
+    if basis is None:
+        basis = BartlettBasis(model, filter_gain, n_lags, tail)
     Q, R = structure.split(theta)
     Q, R = project_psd(Q), project_psd(R)
-    runs, n_basis = theta.shape[0], (g * (g + 1) + p * (p + 1)) // 2
-    if runs <= n_basis:  # fewer runs than basis matrices
-        C_q, C_r = mapping(Q, R)  # the autocovariances of each run's own Q and R
+    runs, n_basis = theta.shape[0], basis.n_basis
+    if runs <= n_basis and not given:  # fewer runs than basis matrices, nothing kept
+        C_q, C_r = basis.mapping(Q, R)  # the autocovariances of each run's own Q and R
         ext = _two_sided(C_q + C_r)
         cov_b = _bartlett_sums(ext, ext, n_lags, tail)
-    else:  # many runs (Monte Carlo): from the autocovariances of each basis matrix
-        basis_q, _ = symmetric_basis(g)
-        basis_r, _ = symmetric_basis(p)
-        C_q, C_r = mapping(basis_q, basis_r)
+    else:  # from the autocovariances of each basis matrix
         weights = np.concatenate([_vech(Q), _vech(R)], axis=1)  # (runs, n_basis)
-        ext = _two_sided(np.concatenate([C_q, C_r], axis=0))
         if n_basis * n_basis < runs:
-            # Bartlett's formula is bilinear in C = sum_i w_i C_i: its value for each
-            # ordered pair of basis matrices, then one quadratic form per run.
-            left, right = np.divmod(np.arange(n_basis * n_basis), n_basis)
-            pairs = _bartlett_sums(ext[left], ext[right], n_lags, tail)
-            pairs = pairs.reshape(n_basis, n_basis, *pairs.shape[1:])
-            cov_b = np.einsum("ri,rj,ijab->rab", weights, weights, pairs)
+            # one quadratic form per run in the sums of each ordered pair of basis matrices
+            cov_b = np.einsum("ri,rj,ijab->rab", weights, weights, basis.pairs)
         else:
-            ext = np.einsum("ri,ilab->rlab", weights, ext)
+            ext = np.einsum("ri,ilab->rlab", weights, basis.autocovariances)
             cov_b = _bartlett_sums(ext, ext, n_lags, tail)
     cov_b = cov_b / max(n_used, 1)
-    pinv = np.linalg.pinv(design)
-    cov = pinv @ cov_b @ pinv.T
+    pseudo = np.linalg.pinv(design) if pinv is None else pinv
+    cov = pseudo @ cov_b @ pseudo.T
     return np.asarray(0.5 * (cov + np.swapaxes(cov, -1, -2)))
 
 
@@ -123,3 +183,10 @@ def _vech(matrices: FloatArray) -> FloatArray:
     size = matrices.shape[-1]
     rows, cols = zip(*[(i, j) for j in range(size) for i in range(j, size)], strict=True)
     return np.asarray(matrices[..., list(rows), list(cols)])
+
+
+def _frozen(array: FloatArray) -> FloatArray:
+    """Read-only: the pieces of a :class:`BartlettBasis` may be shared between calls."""
+    array = np.asarray(array)
+    array.flags.writeable = False
+    return array

@@ -247,10 +247,14 @@ def identifiable_design(
     model: LinearModel,
     filter_gain: FloatArray,
     n_lags: int,
-    structure: NoiseStructure | None,
+    structure: NoiseStructure | ResolvedStructure | None,
     rank_rtol: float,
 ) -> CMDesign:
-    resolved = resolve_noise_structure(structure, model.n_noise, model.n_outputs)
+    resolved = (  # a resolved one as it is: resolving again would hold its basis twice
+        structure
+        if isinstance(structure, ResolvedStructure)
+        else resolve_noise_structure(structure, model.n_noise, model.n_outputs)
+    )
     resolved.require_free_parameters()
     rtol = check_rank_rtol(rank_rtol)
     bound = counting_bound(model.n_states, model.n_outputs)

@@ -7,9 +7,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-from .._arguments import closed_loop_matrix
 from .._batching import Batch
-from .._gain import burn_in_for
 from .._identifiability import ScaledQR
 from .._linalg import FloatArray, boundary_mask, project_psd, smallest_eigenvalues
 from .._model import LinearModel, ResolvedStructure
@@ -31,8 +29,6 @@ from ..exceptions import (
     ModelError,
 )
 from ._bartlett import (
-    BARTLETT_DECAY,
-    BARTLETT_MAX_TAIL,
     BARTLETT_MAX_WORK,
     bartlett_parameter_covariance,
     bartlett_work,
@@ -41,6 +37,7 @@ from ._design import (
     CMDesign,
     cm_design,
 )
+from ._memo import gain_facts
 
 __all__ = ["Constraint", "check_constraint", "cm_parameter_covariance", "solve_cm"]
 
@@ -202,7 +199,10 @@ def _uncertainty(
     covariance, notes = _parameter_covariance(design, sol.theta, n_used)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
     Q, R = structure.split(sol.theta)
-    zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
+    if np.any(sol.active):  # only constrained runs can sit on the boundary
+        zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
+    else:
+        zero_counts = np.zeros((sol.active.shape[0], 2), dtype=np.intp)
     on_boundary = np.any(zero_counts > 0, axis=1)
     warn_boundary(on_boundary, zero_counts, _se_text(structure, se * scale2, on_boundary))
     boundary_params = _boundary_parameters(structure, sol.theta, on_boundary)
@@ -234,8 +234,8 @@ def _parameter_covariance(
     nan = np.full((theta.shape[0], k, k), np.nan)
     if n_used <= 0:
         return nan, ("standard errors need the number of innovations (pass n_used).",)
-    closed = closed_loop_matrix(design.model, design.filter_gain)
-    tail = burn_in_for(closed, 0, decay=BARTLETT_DECAY, cap=BARTLETT_MAX_TAIL)
+    facts = gain_facts(design.model, design.filter_gain)
+    tail = facts.bartlett_tail
     work = bartlett_work(design.n_lags, design.model.n_outputs, tail)
     if work > BARTLETT_MAX_WORK:
         return nan, (
@@ -251,6 +251,8 @@ def _parameter_covariance(
         theta,
         n_used,
         tail,
+        basis=facts.bartlett_basis(design.n_lags),
+        pinv=facts.pseudo_inverse(design.matrix),
     )
     return cov, ()
 
@@ -323,8 +325,8 @@ def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatAr
             "cm_parameter_covariance takes a single-log estimate; loop over the runs of a batch."
         )
     design = cm_design(model, estimate.filter_gain, estimate.n_lags, estimate.structure)
-    closed = closed_loop_matrix(model, estimate.filter_gain)
-    tail = burn_in_for(closed, 0, decay=BARTLETT_DECAY, cap=BARTLETT_MAX_TAIL)
+    facts = gain_facts(model, estimate.filter_gain)  # the pieces the estimate itself used
+    tail = facts.bartlett_tail
     theta = np.asarray(estimate.theta)[None]
     cov = bartlett_parameter_covariance(
         model,
@@ -335,5 +337,7 @@ def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatAr
         theta,
         max(estimate.n_used, 1),
         tail,
+        basis=facts.bartlett_basis(estimate.n_lags),
+        pinv=facts.pseudo_inverse(design.matrix),
     )
     return np.asarray(cov[0])

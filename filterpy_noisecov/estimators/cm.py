@@ -20,15 +20,16 @@ data using semidefinite programming and optimal weighting", Automatica 45
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._arguments import as_initial_state, as_inputs, check_filter_gain, closed_loop_matrix
+from .._arguments import as_initial_state, as_inputs, check_filter_gain
 from .._autocovariance import check_lags, streamed_autocovariance
-from .._gain import burn_in_for, transient_left, usable_filter
+from .._gain import usable_filter
 from .._linalg import FloatArray
 from .._model import LinearModel, check_model
 from .._result import CMEstimate
@@ -53,6 +54,7 @@ from ._design import (
     identifiable_design,
     observability_index,
 )
+from ._memo import GainFacts, cached_design, default_lags, gain_facts
 from ._refine import (
     DEFAULT_MAX_ITERATIONS,
     DEFAULT_TOLERANCE,
@@ -173,7 +175,7 @@ def resolve_gain(
                 "pass either filter_gain or the initial guesses Q0 and R0, not both: the "
                 "guesses only serve to compute a steady-state gain."
             )
-        L = check_filter_gain(model, filter_gain)
+        L = check_filter_gain(model, filter_gain, radius=_cached_radius(model))
         return L, "K = 0 predictor" if not np.any(L) else "given filter gain", ()
     if Q0 is None or R0 is None:
         raise ModelError(
@@ -186,6 +188,11 @@ def resolve_gain(
     usable = usable_filter(model, Q0_arr, R0_arr, n_samples=max(n_samples, 1))
     notes = tuple(f"starting gain: {line}" for line in usable.describe() if "exceeds" not in line)
     return check_filter_gain(model, usable.gain.filter_gain), "steady-state gain of Q0, R0", notes
+
+
+def _cached_radius(model: LinearModel) -> Callable[[FloatArray], float]:
+    """``rho(F - K_p H)`` of a gain, remembered with its other facts."""
+    return lambda L: gain_facts(model, L).spectral_radius
 
 
 #: A first innovation this many times the data's RMS means x0 does not describe the log.
@@ -211,9 +218,9 @@ def _check_start(
 BURN_IN_WARN = 0.1
 
 
-def _warn_capped_burn_in(closed: FloatArray, burn: int) -> None:
+def _warn_capped_burn_in(facts: GainFacts, burn: int) -> None:
     """ShortLogWarning when the capped default burn-in leaves much of the start-up transient."""
-    left = transient_left(closed, burn)
+    left = facts.transient_left(burn)
     if left > BURN_IN_WARN:
         warn(
             f"the log is short for this filter's start-up: the default burn-in ({burn} samples, "
@@ -259,7 +266,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
                 "one pass with the gain of Q0, R0; refine=True re-estimates with the gain of "
                 "the estimate (lower variance when the guesses are far off)",
             )
-        return replace(est, notes=est.notes + notes)
+        return replace(est, notes=est.notes + notes) if notes else est  # replace copies arrays
     start_covariances = None
     if o.Q0 is not None and o.R0 is not None:  # resolve_gain has checked them
         start_covariances = (
@@ -305,7 +312,7 @@ class _Pass:
         scale = data_scale(z, rms)
         if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
             z, u, start = z / scale, u / scale, start / scale
-        lags = default_n_lags(model) if o.n_lags is None else check_lags(o.n_lags)
+        lags = default_lags(model) if o.n_lags is None else check_lags(o.n_lags)
         fixed_burn = None if o.burn_in is None else check_count(o.burn_in, "burn_in", minimum=0)
         check_constraint(o.constraint)
         refining = check_refine(o.refine, z.ndim == 3)
@@ -325,10 +332,10 @@ class _Pass:
     def __call__(self, L: FloatArray, source: str) -> CMEstimate:
         """The estimate with filter gain ``L`` (``source`` says where it came from)."""
         model, n_samples, lags = self.model, self.z.shape[-2], self.lags
-        closed = closed_loop_matrix(model, L)
-        burn = burn_in_for(closed, n_samples) if self.fixed_burn is None else self.fixed_burn
+        facts = gain_facts(model, L)
+        burn = facts.burn_in(n_samples) if self.fixed_burn is None else self.fixed_burn
         if self.fixed_burn is None:
-            _warn_capped_burn_in(closed, burn)
+            _warn_capped_burn_in(facts, burn)
         if n_samples - burn < 2 * lags:
             raise DataError(
                 f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so "
@@ -336,8 +343,10 @@ class _Pass:
                 f"{2 * lags}; use a longer log or fewer lags."
             )
         o = self.options
-        design = identifiable_design(model, L, lags, o.structure, o.rank_rtol)
-        C_hat = streamed_autocovariance(model, self.z, L, self.u, self.start, lags, burn)
+        design = cached_design(model, L, lags, o.structure, self.recorded["rank_rtol"])
+        C_hat = streamed_autocovariance(
+            model, self.z, L, self.u, self.start, lags, burn, kernel=facts.kernel
+        )
         used = self.recorded | {
             "gain": source,
             "burn_in": burn,
