@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Literal, Union
 
 import numpy as np
@@ -359,6 +360,19 @@ class CovarianceStructure:
         return np.asarray(
             np.moveaxis(solution.reshape(self.n_parameters, *np.shape(matrix)[:-2]), 0, -1)
         )
+
+    @cached_property  # the basis is read-only: computed once per structure
+    def off_diagonal_entries(self) -> tuple[tuple[int, int, int], ...]:
+        """``(index, i, j)`` of each parameter that is one off-diagonal entry ``(i, j)``,
+        ``i < j`` (none for kind ``"basis"``: its coefficients are not entries)."""
+        if self.kind == "basis":
+            return ()
+        entries = []
+        for index, basis in enumerate(self.basis):
+            nonzero = np.argwhere(basis)
+            if len(nonzero) == 2:
+                entries.append((index, int(nonzero[0][0]), int(nonzero[0][1])))
+        return tuple(entries)
 
     @property
     def psd_projection_keeps_structure(self) -> bool:

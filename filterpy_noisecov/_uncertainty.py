@@ -59,11 +59,8 @@ def relative_standard_errors(
 def _sizes(part: CovarianceStructure, theta: FloatArray, matrix: FloatArray) -> FloatArray:
     sizes = np.abs(theta).astype(float)
     diag = np.sqrt(np.maximum(np.einsum("...ii->...i", matrix), 0.0))
-    for index, basis in enumerate(part.basis):
-        nonzero = np.argwhere(basis)
-        if part.kind != "basis" and len(nonzero) == 2:  # one off-diagonal entry (i, j)
-            i, j = nonzero[0]
-            sizes[..., index] = diag[..., i] * diag[..., j]
+    for index, i, j in part.off_diagonal_entries:
+        sizes[..., index] = diag[..., i] * diag[..., j]
     return sizes
 
 

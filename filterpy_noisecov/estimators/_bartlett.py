@@ -3,7 +3,7 @@ autocovariances (the standard errors of the correlation method)."""
 
 from __future__ import annotations
 
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -15,12 +15,15 @@ __all__ = [
     "BARTLETT_DECAY",
     "BARTLETT_MAX_TAIL",
     "BARTLETT_MAX_WORK",
+    "KEPT_PAIRS_PER_RUN",
     "BartlettBasis",
     "bartlett_parameter_covariance",
     "bartlett_reach",
     "bartlett_work",
 ]
 
+#: A kept basis with at most this many ordered pairs per run is weighed by its pair sums.
+KEPT_PAIRS_PER_RUN = 4
 #: Above this many multiply-adds per run, Bartlett's formula is not evaluated eagerly.
 BARTLETT_MAX_WORK = 2e8
 #: The tail of the innovation autocovariance summed in Bartlett's formula stops below this.
@@ -117,9 +120,13 @@ def bartlett_parameter_covariance(
     theta : (n_runs, k) array
         Estimates, in the structure's linear coordinates.
     basis : BartlettBasis, optional
-        The shared pieces of this problem, when the caller keeps them: every run
-        is then weighed from them (equal to the direct evaluation up to round-off).
-        Without it, runs fewer than the basis matrices are evaluated directly.
+        The shared pieces of this problem, when the caller keeps them. Runs are
+        weighed from the basis autocovariances (equal to the direct evaluation up
+        to round-off) when there are more runs than basis matrices, or when the
+        basis is given and has at most two matrices per run (by the pair sums when
+        there are many runs, or a given basis has at most
+        :data:`KEPT_PAIRS_PER_RUN` pairs per run); otherwise each run is evaluated
+        directly at its own ``Q`` and ``R``.
     pinv : (k, rows) array, optional
         ``np.linalg.pinv(design)``, when the caller keeps it.
     """
@@ -129,13 +136,19 @@ def bartlett_parameter_covariance(
     Q, R = structure.split(theta)
     Q, R = project_psd(Q), project_psd(R)
     runs, n_basis = theta.shape[0], basis.n_basis
-    if runs <= n_basis and not given:  # fewer runs than basis matrices, nothing kept
+    # Weighing a kept basis pays when its solves are no more than those of the runs' own
+    # Q and R (two per run); a fresh basis only for more runs than basis matrices.
+    weighed = runs > n_basis or (given and n_basis <= 2 * runs)
+    # The pair sums cost n_basis^2 evaluations once: worth it for many runs, or for a
+    # kept basis of a few matrices (a scalar model's two) that many calls share.
+    paired = n_basis * n_basis < runs or (given and n_basis * n_basis <= KEPT_PAIRS_PER_RUN * runs)
+    if not weighed:
         C_q, C_r = basis.mapping(Q, R)  # the autocovariances of each run's own Q and R
         ext = _two_sided(C_q + C_r)
         cov_b = _bartlett_sums(ext, ext, n_lags, tail)
     else:  # from the autocovariances of each basis matrix
         weights = np.concatenate([_vech(Q), _vech(R)], axis=1)  # (runs, n_basis)
-        if n_basis * n_basis < runs:
+        if paired:
             # one quadratic form per run in the sums of each ordered pair of basis matrices
             cov_b = np.einsum("ri,rj,ijab->rab", weights, weights, basis.pairs)
         else:
@@ -180,9 +193,15 @@ def _bartlett_sums(X: FloatArray, Y: FloatArray, n_lags: int, tail: int) -> Floa
 
 def _vech(matrices: FloatArray) -> FloatArray:
     """Coordinates in :func:`symmetric_basis` (lower triangle, column by column)."""
-    size = matrices.shape[-1]
-    rows, cols = zip(*[(i, j) for j in range(size) for i in range(j, size)], strict=True)
-    return np.asarray(matrices[..., list(rows), list(cols)])
+    rows, cols = _lower_triangle(matrices.shape[-1])
+    return np.asarray(matrices[..., rows, cols])
+
+
+@lru_cache(maxsize=64)
+def _lower_triangle(size: int) -> tuple[list[int], list[int]]:
+    """Row and column indices of the lower triangle, column by column (once per size)."""
+    pairs = [(i, j) for j in range(size) for i in range(j, size)]
+    return [i for i, _ in pairs], [j for _, j in pairs]
 
 
 def _frozen(array: FloatArray) -> FloatArray:

@@ -1,9 +1,9 @@
 """What the correlation method derives from a model and a gain alone, kept across calls.
 
 Estimating many logs of one model with one gain (a fleet, a Monte Carlo study,
-a tuning loop) rebuilt the same design, rank test, innovation filter, burn-in
-and Bartlett map on every call: for a scalar model that fixed cost was several
-times the data pass itself. The pieces are pure functions of the model's
+a monitoring loop) rebuilt the same design, rank test, innovation filter,
+burn-in and Bartlett pieces on every call: for a scalar model that fixed cost
+was several times the data pass itself. The pieces are pure functions of the model's
 arrays, the gain and the options, so they are kept in small LRU caches keyed by
 the *bytes* of those arrays (never by object identity: a different array with
 equal values hits, any changed entry misses). Only successful builds are
@@ -33,6 +33,7 @@ from ._design import CMDesign, default_n_lags, identifiable_design
 
 __all__ = [
     "MAX_CACHED_BYTES",
+    "MAX_DEFAULT_SIZE",
     "MAX_ENTRIES",
     "MAX_ENTRIES_PER_GAIN",
     "MAX_KEY_BYTES",
@@ -50,6 +51,8 @@ MAX_ENTRIES_PER_GAIN = 4
 #: Models and structures whose arrays are larger than this are not cached at all (the
 #: keys hold a copy of their bytes; the work of such problems dwarfs the call overhead).
 MAX_KEY_BYTES = 2**17
+#: The default (full) structure is kept for noise and output counts up to this.
+MAX_DEFAULT_SIZE = 16
 #: Designs, maps and matrices larger than this are rebuilt per call: their build cost
 #: dwarfs the call overhead anyway, and holding them would keep large memory alive.
 MAX_CACHED_BYTES = 2**18
@@ -176,6 +179,7 @@ class GainFacts:
 _GAINS: _LRU[tuple[Hashable, ...], GainFacts] = _LRU(MAX_ENTRIES)
 _DESIGNS: _LRU[tuple[Hashable, ...], CMDesign] = _LRU(MAX_ENTRIES)
 _LAGS: _LRU[tuple[Hashable, ...], int] = _LRU(MAX_ENTRIES)
+_STRUCTURES: _LRU[tuple[int, int], ResolvedStructure] = _LRU(MAX_ENTRIES)
 
 
 def _small(*arrays: FloatArray) -> bool:
@@ -203,6 +207,16 @@ def default_lags(model: LinearModel) -> int:
     return _LAGS.get(model_key(model), lambda: default_n_lags(model))
 
 
+def _resolved(structure: NoiseStructure | None, n_noise: int, n_outputs: int) -> ResolvedStructure:
+    """The resolved structure; the default (full) one is resolved once per small size
+    (its arrays are read-only, so estimates may share it)."""
+    if structure is not None or max(n_noise, n_outputs) > MAX_DEFAULT_SIZE:
+        return resolve_noise_structure(structure, n_noise, n_outputs)
+    return _STRUCTURES.get(
+        (n_noise, n_outputs), lambda: resolve_noise_structure(None, n_noise, n_outputs)
+    )
+
+
 def cached_design(
     model: LinearModel,
     filter_gain: FloatArray,
@@ -217,7 +231,7 @@ def cached_design(
     own copy of the identifiability report, so nothing a caller holds can reach
     the cached arrays.
     """
-    resolved = resolve_noise_structure(structure, model.n_noise, model.n_outputs)
+    resolved = _resolved(structure, model.n_noise, model.n_outputs)
     parts = (resolved.Q, resolved.R)
     design_bytes = 8 * n_lags * model.n_outputs**2 * resolved.n_parameters
     small = _model_is_small(model) and _small(*(a for s in parts for a in (s.basis, s.offset)))
@@ -252,7 +266,7 @@ def cached_design(
 
 def clear_caches() -> None:
     """Forget every cached design and gain (for tests and memory-conscious callers)."""
-    for cache in (_GAINS, _DESIGNS, _LAGS):
+    for cache in (_GAINS, _DESIGNS, _LAGS, _STRUCTURES):
         cache.clear()
 
 

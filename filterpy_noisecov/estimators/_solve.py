@@ -37,7 +37,7 @@ from ._design import (
     CMDesign,
     cm_design,
 )
-from ._memo import gain_facts
+from ._memo import GainFacts, gain_facts
 
 __all__ = ["Constraint", "check_constraint", "cm_parameter_covariance", "solve_cm"]
 
@@ -96,13 +96,16 @@ def solve_cm(
     n_samples: int,
     burn_in: int,
     scale2: float = 1.0,
+    facts: GainFacts | None = None,
 ) -> CMEstimate:
     """Solve the (constrained) least squares for one or many autocovariance stacks.
 
     ``autocovariance`` may be in scaled units (data divided by ``sqrt(scale2)``,
     a power of two): the problem is solved there and the results multiplied
     back, so solvers never see numbers near the ends of float64. Large or tiny
-    given autocovariances are scaled the same way.
+    given autocovariances are scaled the same way. ``facts`` are the
+    :class:`~filterpy_noisecov.estimators._memo.GainFacts` of the design's model
+    and gain, when the caller already has them.
     """
     check_constraint(constraint)
     batch = Batch.of(autocovariance, base_ndim=3)
@@ -114,7 +117,7 @@ def solve_cm(
     rhs = (C - scaled.offset).reshape(C.shape[0], -1)
     sol = _least_squares(scaled, rhs, constraint)
     n_used = n_samples - burn_in
-    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2)
+    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2, facts)
     structure = scaled.structure
     Q, R = structure.split(sol.theta)
     Q_u, R_u = structure.split(sol.theta_unconstrained)
@@ -192,14 +195,14 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
 
 
 def _uncertainty(
-    design: CMDesign, sol: _Solution, n_used: int, scale2: float
+    design: CMDesign, sol: _Solution, n_used: int, scale2: float, facts: GainFacts | None
 ) -> tuple[FloatArray, BoolArray, tuple[str, ...]]:
     """Parameter covariance, boundary flags and notes; the short-log and boundary warnings."""
     structure = design.structure
-    covariance, notes = _parameter_covariance(design, sol.theta, n_used)
+    covariance, notes = _parameter_covariance(design, sol.theta, n_used, facts)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
-    Q, R = structure.split(sol.theta)
     if np.any(sol.active):  # only constrained runs can sit on the boundary
+        Q, R = structure.split(sol.theta)
         zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
     else:
         zero_counts = np.zeros((sol.active.shape[0], 2), dtype=np.intp)
@@ -227,14 +230,16 @@ def _scaled_design(design: CMDesign, factor: float) -> CMDesign:
 
 
 def _parameter_covariance(
-    design: CMDesign, theta: FloatArray, n_used: int
+    design: CMDesign, theta: FloatArray, n_used: int, facts: GainFacts | None = None
 ) -> tuple[FloatArray, tuple[str, ...]]:
-    """Bartlett covariance of every run's parameters, or NaN with a note saying why not."""
+    """Bartlett covariance of every run's parameters, or NaN with a note saying why not
+    (``facts``: the design's :class:`GainFacts`, when the caller has them)."""
     k = theta.shape[1]
     nan = np.full((theta.shape[0], k, k), np.nan)
     if n_used <= 0:
         return nan, ("standard errors need the number of innovations (pass n_used).",)
-    facts = gain_facts(design.model, design.filter_gain)
+    if facts is None:
+        facts = gain_facts(design.model, design.filter_gain)
     tail = facts.bartlett_tail
     work = bartlett_work(design.n_lags, design.model.n_outputs, tail)
     if work > BARTLETT_MAX_WORK:

@@ -361,6 +361,7 @@ class _Pass:
             n_samples=n_samples,
             burn_in=burn,
             scale2=self.scale**2,
+            facts=facts,
         )
 
 
