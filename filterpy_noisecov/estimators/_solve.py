@@ -7,9 +7,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-from .._arguments import closed_loop_matrix
 from .._batching import Batch
-from .._gain import burn_in_for
 from .._identifiability import ScaledQR
 from .._linalg import FloatArray, boundary_mask, project_psd, smallest_eigenvalues
 from .._model import LinearModel, ResolvedStructure
@@ -31,8 +29,6 @@ from ..exceptions import (
     ModelError,
 )
 from ._bartlett import (
-    BARTLETT_DECAY,
-    BARTLETT_MAX_TAIL,
     BARTLETT_MAX_WORK,
     bartlett_parameter_covariance,
     bartlett_work,
@@ -41,6 +37,7 @@ from ._design import (
     CMDesign,
     cm_design,
 )
+from ._memo import GainFacts, gain_facts
 
 __all__ = ["Constraint", "check_constraint", "cm_parameter_covariance", "solve_cm"]
 
@@ -99,13 +96,16 @@ def solve_cm(
     n_samples: int,
     burn_in: int,
     scale2: float = 1.0,
+    facts: GainFacts | None = None,
 ) -> CMEstimate:
     """Solve the (constrained) least squares for one or many autocovariance stacks.
 
     ``autocovariance`` may be in scaled units (data divided by ``sqrt(scale2)``,
     a power of two): the problem is solved there and the results multiplied
     back, so solvers never see numbers near the ends of float64. Large or tiny
-    given autocovariances are scaled the same way.
+    given autocovariances are scaled the same way. ``facts`` are the
+    :class:`~filterpy_noisecov.estimators._memo.GainFacts` of the design's model
+    and gain, when the caller already has them.
     """
     check_constraint(constraint)
     batch = Batch.of(autocovariance, base_ndim=3)
@@ -117,7 +117,7 @@ def solve_cm(
     rhs = (C - scaled.offset).reshape(C.shape[0], -1)
     sol = _least_squares(scaled, rhs, constraint)
     n_used = n_samples - burn_in
-    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2)
+    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2, facts)
     structure = scaled.structure
     Q, R = structure.split(sol.theta)
     Q_u, R_u = structure.split(sol.theta_unconstrained)
@@ -195,14 +195,17 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
 
 
 def _uncertainty(
-    design: CMDesign, sol: _Solution, n_used: int, scale2: float
+    design: CMDesign, sol: _Solution, n_used: int, scale2: float, facts: GainFacts | None
 ) -> tuple[FloatArray, BoolArray, tuple[str, ...]]:
     """Parameter covariance, boundary flags and notes; the short-log and boundary warnings."""
     structure = design.structure
-    covariance, notes = _parameter_covariance(design, sol.theta, n_used)
+    covariance, notes = _parameter_covariance(design, sol.theta, n_used, facts)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
-    Q, R = structure.split(sol.theta)
-    zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
+    if np.any(sol.active):  # only constrained runs can sit on the boundary
+        Q, R = structure.split(sol.theta)
+        zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
+    else:
+        zero_counts = np.zeros((sol.active.shape[0], 2), dtype=np.intp)
     on_boundary = np.any(zero_counts > 0, axis=1)
     warn_boundary(on_boundary, zero_counts, _se_text(structure, se * scale2, on_boundary))
     boundary_params = _boundary_parameters(structure, sol.theta, on_boundary)
@@ -227,15 +230,17 @@ def _scaled_design(design: CMDesign, factor: float) -> CMDesign:
 
 
 def _parameter_covariance(
-    design: CMDesign, theta: FloatArray, n_used: int
+    design: CMDesign, theta: FloatArray, n_used: int, facts: GainFacts | None = None
 ) -> tuple[FloatArray, tuple[str, ...]]:
-    """Bartlett covariance of every run's parameters, or NaN with a note saying why not."""
+    """Bartlett covariance of every run's parameters, or NaN with a note saying why not
+    (``facts``: the design's :class:`GainFacts`, when the caller has them)."""
     k = theta.shape[1]
     nan = np.full((theta.shape[0], k, k), np.nan)
     if n_used <= 0:
         return nan, ("standard errors need the number of innovations (pass n_used).",)
-    closed = closed_loop_matrix(design.model, design.filter_gain)
-    tail = burn_in_for(closed, 0, decay=BARTLETT_DECAY, cap=BARTLETT_MAX_TAIL)
+    if facts is None:
+        facts = gain_facts(design.model, design.filter_gain)
+    tail = facts.bartlett_tail
     work = bartlett_work(design.n_lags, design.model.n_outputs, tail)
     if work > BARTLETT_MAX_WORK:
         return nan, (
@@ -251,6 +256,8 @@ def _parameter_covariance(
         theta,
         n_used,
         tail,
+        basis=facts.bartlett_basis(design.n_lags),
+        pinv=facts.pseudo_inverse(design.matrix),
     )
     return cov, ()
 
@@ -323,8 +330,8 @@ def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatAr
             "cm_parameter_covariance takes a single-log estimate; loop over the runs of a batch."
         )
     design = cm_design(model, estimate.filter_gain, estimate.n_lags, estimate.structure)
-    closed = closed_loop_matrix(model, estimate.filter_gain)
-    tail = burn_in_for(closed, 0, decay=BARTLETT_DECAY, cap=BARTLETT_MAX_TAIL)
+    facts = gain_facts(model, estimate.filter_gain)  # the pieces the estimate itself used
+    tail = facts.bartlett_tail
     theta = np.asarray(estimate.theta)[None]
     cov = bartlett_parameter_covariance(
         model,
@@ -335,5 +342,7 @@ def cm_parameter_covariance(model: LinearModel, estimate: CMEstimate) -> FloatAr
         theta,
         max(estimate.n_used, 1),
         tail,
+        basis=facts.bartlett_basis(estimate.n_lags),
+        pinv=facts.pseudo_inverse(design.matrix),
     )
     return np.asarray(cov[0])
