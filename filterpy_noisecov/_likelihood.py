@@ -36,6 +36,7 @@ import scipy.linalg
 from ._innovations import filtered_innovations
 from ._linalg import FloatArray, SchurForm, inverse_and_logdet
 from ._model import LinearModel
+from ._result import BoolArray
 from .exceptions import ModelError
 
 __all__ = [
@@ -272,11 +273,8 @@ def likelihood_pass(
     """
     runs, N, _ = z.shape
     k = noise.n_parameters if with_score else 0
-    dQ = noise.dQ[:, :k]
     dR = noise.dR[:, :k]
     observed = ~np.isnan(z)
-    missing_steps = np.flatnonzero(~observed.all(axis=(0, 2)))
-    last_gap = int(missing_steps[-1]) if missing_steps.size else -1
     n_observed = observed.sum(axis=(1, 2)).astype(np.float64)
     state = _Filter(
         start.x0.copy(),
@@ -287,9 +285,40 @@ def likelihood_pass(
     )
     loglik = np.zeros(runs)
     score = np.zeros((runs, k))
+    steady_from = _transient(model, z, u, observed, state, noise, loglik, score, tolerance)
+    if state.diffuse is not None:
+        state.diffuse.close(loglik, score)
+    information = None
+    if steady_from < N:
+        gain = _steady(
+            model, z[:, steady_from:], u[:, steady_from:], state, noise.R, dR, loglik, score
+        )
+        if k and model.n_states <= MAX_KRONECKER_STATES:
+            information = N * steady_information(model, gain)
+    loglik -= 0.5 * LOG_2PI * n_observed
+    return LikelihoodPass(loglik, score, n_observed, steady_from, information)
+
+
+def _transient(
+    model: LinearModel,
+    z: FloatArray,
+    u: FloatArray,
+    observed: BoolArray,
+    state: _Filter,
+    noise: NoiseDerivatives,
+    loglik: FloatArray,
+    score: FloatArray,
+    tolerance: float,
+) -> int:
+    """Step the filter and its derivatives until the gain settles (a time-invariant model,
+    no measurement missing after it) or the log ends, in place; where it stopped."""
+    N = z.shape[1]
+    k = score.shape[1]
+    dQ, dR = noise.dQ[:, :k], noise.dR[:, :k]
+    missing_steps = np.flatnonzero(~observed.all(axis=(0, 2)))
+    last_gap = int(missing_steps[-1]) if missing_steps.size else -1
     time_invariant = not model.is_time_varying
     GQG, dGQG = _process_noise(model.G if time_invariant else model.G[0], noise.Q, dQ)
-    steady_from = N
     for step in range(N):
         F, H, G, B, D = model.at(step)
         if not time_invariant:
@@ -305,27 +334,11 @@ def likelihood_pass(
         if state.diffuse is not None:
             state.diffuse.A = F @ state.diffuse.A
             state.diffuse.dA = F @ state.diffuse.dA
-        if (
-            time_invariant
-            and tolerance > 0
-            and step > last_gap
-            and step + 1 < N
-            and _settled(previous, (state.P, state.dP), tolerance)
-            and (state.diffuse is None or state.diffuse.spent())
-        ):
-            steady_from = step + 1
-            break
-    if state.diffuse is not None:
-        state.diffuse.close(loglik, score)
-    information = None
-    if steady_from < N:
-        gain = _steady(
-            model, z[:, steady_from:], u[:, steady_from:], state, noise.R, dR, loglik, score
-        )
-        if k and model.n_states <= MAX_KRONECKER_STATES:
-            information = N * steady_information(model, gain)
-    loglik -= 0.5 * LOG_2PI * n_observed
-    return LikelihoodPass(loglik, score, n_observed, steady_from, information)
+        settles = time_invariant and tolerance > 0 and last_gap < step < N - 1
+        if settles and _settled(previous, (state.P, state.dP), tolerance):
+            if state.diffuse is None or state.diffuse.spent():
+                return int(step + 1)
+    return int(N)
 
 
 def _process_noise(G: FloatArray, Q: FloatArray, dQ: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -353,7 +366,7 @@ def _measurement_update(
     state: _Filter,
     z: FloatArray,
     u: FloatArray,
-    observed: FloatArray,
+    observed: BoolArray,
     H: FloatArray,
     D: FloatArray,
     R: FloatArray,

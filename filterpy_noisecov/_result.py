@@ -557,9 +557,9 @@ class MLEEstimate(NoiseCovEstimate):
         z = float(ndtri(0.5 + 0.5 * level))
         lower, upper = self.entries - z * se, self.entries + z * se
         if scale == "log":
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                spread = np.exp(z * se / self.entries)
             logs = self.variances & (self.entries > 0)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                spread = np.exp(z * se / np.where(logs, self.entries, 1.0))
             lower = np.where(logs, self.entries / spread, lower)
             upper = np.where(logs, self.entries * spread, upper)
         lower = np.where(self.at_zero, 0.0, lower)
