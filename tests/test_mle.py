@@ -375,3 +375,51 @@ def test_nile_local_level_reproduces_the_published_maximum():
     assert est.options["initialization"] == "diffuse" and est.converged
     assert est.R[0, 0] == pytest.approx(15099.0, rel=2e-4)
     assert est.Q[0, 0] == pytest.approx(1469.1, rel=2e-4)
+
+
+def test_tune_a_filterpy_filter_by_maximum_likelihood_without_touching_it():
+    from filterpy.common import Q_discrete_white_noise
+    from filterpy.kalman import KalmanFilter
+
+    from filterpy_noisecov import tune
+
+    F = 0.99 * np.array([[1.0, 1.0], [0.0, 1.0]])
+    true_Q = Q_discrete_white_noise(2, 1.0, 0.5)
+    z = simulate(LinearModel(F, [[1.0, 0.0]]), true_Q, 1.0, 3000, rng=15)
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.F, kf.H = F.copy(), np.array([[1.0, 0.0]])
+    kf.Q, kf.R, kf.P = true_Q / 10, np.array([[10.0]]), np.eye(2) * 10
+    before = {name: np.array(getattr(kf, name)) for name in ("F", "H", "Q", "R", "P", "x")}
+    tuned, report = tune(kf, z, method="mle", q_structure="scale")
+    for name, value in before.items():
+        np.testing.assert_array_equal(getattr(kf, name), value)
+    est = report.estimate
+    assert isinstance(est, MLEEstimate) and est.options["initialization"] == "known"
+    scale, r = est.entries  # Q = scale * kf.Q, and the truth is 10 * kf.Q
+    assert abs(scale - 10) < 4 * est.standard_errors[0] and abs(r - 1) < 4 * est.standard_errors[1]
+    np.testing.assert_allclose(tuned.Q, scale * kf.Q, rtol=1e-12)
+
+
+def test_estimate_statespace_and_the_command_line_take_mle(tmp_path, capsys):
+    import json
+
+    import control
+
+    from filterpy_noisecov import estimate_statespace
+    from filterpy_noisecov.cli import main
+
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 3000, rng=16)
+    system = control.ss([[0.9]], [[1.0]], [[1.0]], [[0.0]], dt=1)
+    result = estimate_statespace(system, z, method="mle")
+    direct = estimate(model, z, method="mle")
+    np.testing.assert_allclose(result.estimate.entries, direct.entries, rtol=1e-7)
+    (tmp_path / "m.json").write_text(json.dumps({"F": [[0.9]], "H": [[1.0]]}))
+    np.save(tmp_path / "z.npy", z)
+    out = tmp_path / "est.json"
+    argv = ["estimate", "--method", "mle", str(tmp_path / "m.json"), str(tmp_path / "z.npy")]
+    assert main([*argv, "--json", str(out)]) == 0
+    saved = json.loads(out.read_text())
+    assert saved["method"] == "mle" and "log_likelihood" in saved
+    np.testing.assert_allclose(saved["entries"], direct.entries, rtol=1e-3)
+    assert "log-likelihood" in capsys.readouterr().out

@@ -375,6 +375,7 @@ def _newton(
             step[near] = _newton_direction(hess, score[near], free[near])
         gain = 0.5 * np.einsum("rk,rk->r", step, score)
         done = ~far & (gain <= tolerance * n_scalars[active])
+        _polish(problem, search, active[done], step[done])
         search.converged[active[done]] = True
         search.iterations[active] += 1
         moving = ~done
@@ -385,6 +386,21 @@ def _newton(
         step *= np.minimum(1.0, 2.0 / np.maximum(longest, 1e-300))[:, None]  # at most e^2
         _to_zero(problem, search, act, step, variance_scale[act])
         _line_search(problem, search, act, step)
+
+
+def _polish(
+    problem: _Problem,
+    search: _Search,
+    rows: np.ndarray[Any, np.dtype[np.intp]],
+    step: FloatArray,
+) -> None:
+    """Take the last (tiny) Newton step of converged runs where it does not lower the
+    likelihood: Newton's quadratic convergence puts them at the maximum to round-off."""
+    if rows.size == 0:
+        return
+    trial = np.where(search.at_zero[rows], -np.inf, search.theta[rows] + step)
+    out = problem.evaluate(trial, rows)
+    search.accept(rows, out, trial, out.log_likelihood >= search.loglik[rows])
 
 
 def _to_zero(
