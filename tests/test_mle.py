@@ -4,6 +4,7 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
 
 from filterpy_noisecov import (
     DataError,
@@ -24,6 +25,7 @@ from filterpy_noisecov._likelihood import (
 )
 from filterpy_noisecov.estimators.mle import _log_parametrisation
 from filterpy_noisecov.examples import seed_example
+from filterpy_noisecov.testing import strategies as nst
 
 from .helpers import readonly_copy
 
@@ -423,3 +425,30 @@ def test_estimate_statespace_and_the_command_line_take_mle(tmp_path, capsys):
     assert saved["method"] == "mle" and "log_likelihood" in saved
     np.testing.assert_allclose(saved["entries"], direct.entries, rtol=1e-3)
     assert "log-likelihood" in capsys.readouterr().out
+
+
+@settings(max_examples=15, deadline=None)
+@given(nst.problems(max_states=3, max_outputs=2, gains=("zero",)))
+def test_property_fast_pass_and_score_on_random_stable_systems(problem):
+    """On random stable systems: the constant-gain route equals the step-by-step recursion,
+    and the score equals central differences of the log-likelihood."""
+    model, structure = problem.model, problem.structure
+    z = simulate(model, problem.Q, problem.R, 1500, rng=0)
+    pq, pr, theta = _noise(model, problem.Q, problem.R, structure)
+    x0 = np.zeros(model.n_states)
+    fast = _pass(model, theta, pq, pr, z, x0)
+    slow = _pass(model, theta, pq, pr, z, x0, tolerance=0.0)
+    assert fast.log_likelihood[0] == pytest.approx(slow.log_likelihood[0], rel=1e-9)
+    np.testing.assert_allclose(
+        fast.score[0], slow.score[0], rtol=1e-6, atol=1e-6 * np.abs(slow.score).max()
+    )
+    h = 1e-5
+    numeric = [
+        (
+            _pass(model, theta + h * e, pq, pr, z, x0).log_likelihood[0]
+            - _pass(model, theta - h * e, pq, pr, z, x0).log_likelihood[0]
+        )
+        / (2 * h)
+        for e in np.eye(theta.size)
+    ]
+    np.testing.assert_allclose(fast.score[0], numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
