@@ -1,4 +1,4 @@
-"""Built-in example problems.
+"""Built-in example problems and data.
 
 The seed example is the scalar system of Duník, Šimandl & Straka, "Methods for
 estimating state and measurement noise covariance matrices: aspects and
@@ -6,6 +6,8 @@ comparison", SYSID 2009::
 
     x[k+1] = 0.9 x[k] + w[k],   z[k] = x[k] + v[k],   k = 0..400,
     x[0] ~ N(20, 0.1),  Q = 0.5,  R = 1,  10^4 Monte Carlo runs.
+
+:func:`nile` is a real series: the annual flow of the Nile, 1871-1970.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from ._linalg import FloatArray
 from ._model import LinearModel
 
-__all__ = ["PAPER_TABLE", "SeedExample", "seed_example"]
+__all__ = ["PAPER_TABLE", "SeedExample", "nile", "seed_example"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,3 +68,52 @@ PAPER_TABLE: MappingProxyType[str, dict[str, Any]] = MappingProxyType(
         "true": {"mean_Q": 0.5, "mean_R": 1.0, "var_Q": None, "var_R": None},
     }
 )
+
+
+#: Annual flow of the Nile at Aswan, 1871-1970, in 10^8 m^3 (see :func:`nile`).
+_NILE = (
+    1120, 1160, 963, 1210, 1160, 1160, 813, 1230, 1370, 1140, 995, 935, 1110, 994, 1020, 960,
+    1180, 799, 958, 1140, 1100, 1210, 1150, 1250, 1260, 1220, 1030, 1100, 774, 840, 874, 694,
+    940, 833, 701, 916, 692, 1020, 1050, 969, 831, 726, 456, 824, 702, 1120, 1100, 832, 764,
+    821, 768, 845, 864, 862, 698, 845, 744, 796, 1040, 759, 781, 865, 845, 944, 984, 897, 822,
+    1010, 771, 676, 649, 846, 812, 742, 801, 1040, 860, 874, 848, 890, 744, 749, 838, 1050,
+    918, 986, 797, 923, 975, 815, 1020, 906, 901, 1170, 912, 746, 919, 718, 714, 740,
+)  # fmt: skip
+
+
+def nile() -> FloatArray:
+    """Annual flow of the river Nile at Aswan, 1871-1970 (100 values, 10^8 m^3).
+
+    The series Cobb (1978) analysed for a change point (its level drops around
+    1899), and Durbin & Koopman's running example of the local level model
+    ``x[k+1] = x[k] + w[k]``, ``z[k] = x[k] + v[k]``. Their maximum
+    likelihood estimate with the exact diffuse start of the level is
+    ``R = 15099``, ``Q = 1469.1``.
+
+    Returns
+    -------
+    (100,) ndarray
+        A new array on every call: flow of the years 1871 to 1970 in order.
+
+    References
+    ----------
+    G. W. Cobb, "The problem of the Nile: conditional solution to a changepoint
+    problem", Biometrika 65 (1978), 243-251.
+    J. Durbin, S. J. Koopman, *Time Series Analysis by State Space Methods*,
+    2nd ed., Oxford (2012), ch. 2 (the local level model on this series).
+
+    Examples
+    --------
+    >>> from filterpy_noisecov import LinearModel, estimate
+    >>> from filterpy_noisecov.examples import nile
+    >>> y = nile()
+    >>> y.shape, float(y[0]), float(y[-1])
+    ((100,), 1120.0, 740.0)
+    >>> import warnings
+    >>> with warnings.catch_warnings():
+    ...     warnings.simplefilter("ignore")  # 100 samples: Q's standard error is 87 % of Q
+    ...     est = estimate(LinearModel([[1.0]], [[1.0]]), y, method="mle")
+    >>> round(float(est.R[0, 0])), round(float(est.Q[0, 0]))
+    (15099, 1469)
+    """
+    return np.array(_NILE, dtype=np.float64)

@@ -23,7 +23,7 @@ from filterpy_noisecov._likelihood import (
     stationary_start,
 )
 from filterpy_noisecov.estimators.mle import _log_parametrisation
-from filterpy_noisecov.examples import seed_example
+from filterpy_noisecov.examples import nile, seed_example
 
 from .helpers import readonly_copy
 
@@ -311,17 +311,9 @@ def test_clear_errors():
         estimate(stable, np.r_[z[:10], np.inf], method="mle", Q0=1.0, R0=1.0)
 
 
-#: Annual flow of the Nile at Aswan, 1871-1970 (10^8 m^3), the series of Durbin & Koopman's
-#: book, whose local-level MLE (exact diffuse start) is sigma2_eps = 15099, sigma2_eta = 1469.1.
-NILE = np.array(
-    [1120, 1160, 963, 1210, 1160, 1160, 813, 1230, 1370, 1140, 995, 935, 1110, 994, 1020, 960,
-     1180, 799, 958, 1140, 1100, 1210, 1150, 1250, 1260, 1220, 1030, 1100, 774, 840, 874, 694,
-     940, 833, 701, 916, 692, 1020, 1050, 969, 831, 726, 456, 824, 702, 1120, 1100, 832, 764,
-     821, 768, 845, 864, 862, 698, 845, 744, 796, 1040, 759, 781, 865, 845, 944, 984, 897, 822,
-     1010, 771, 676, 649, 846, 812, 742, 801, 1040, 860, 874, 848, 890, 744, 749, 838, 1050,
-     918, 986, 797, 923, 975, 815, 1020, 906, 901, 1170, 912, 746, 919, 718, 714, 740],
-    dtype=float,
-)  # fmt: skip
+#: Durbin & Koopman's local-level MLE on it (exact diffuse start): sigma2_eps = 15099,
+#: sigma2_eta = 1469.1.
+NILE = nile()
 LOCAL_LEVEL = LinearModel([[1.0]], [[1.0]])
 LOCAL_TREND = LinearModel([[1.0, 1.0], [0.0, 1.0]], [[1.0, 0.0]])
 
