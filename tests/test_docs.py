@@ -1,5 +1,7 @@
 """The tutorials run and draw their figures; the committed figures exist and are not empty."""
 
+import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,9 +12,26 @@ ROOT = Path(__file__).resolve().parents[1]
 TUTORIALS = ROOT / "docs" / "tutorials"
 
 
-def _run(script, *args):
+def _run(script, *args, without=()):
+    """Run a tutorial; the modules in ``without`` cannot be imported in it."""
+    command = [sys.executable, str(TUTORIALS / script), *map(str, args)]
+    if without:
+        block = "".join(f"sys.modules[{name!r}] = None; " for name in without)
+        command = [
+            sys.executable,
+            "-c",
+            f"import runpy, sys; {block}sys.argv = sys.argv[1:]; "
+            "runpy.run_path(sys.argv[0], run_name='__main__')",
+            *command[1:],
+        ]
+    # the library of this checkout, also when another one is installed
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
+    }
     result = subprocess.run(
-        [sys.executable, str(TUTORIALS / script), *map(str, args)],
+        command,
+        env=env,
         capture_output=True,
         text=True,
         check=False,
@@ -51,12 +70,32 @@ def test_tutorial3_reproduces_the_table(tmp_path):
     assert _is_png(tmp_path / "slide17.png")
 
 
+def test_tutorial4_fits_the_nile_by_maximum_likelihood(tmp_path):
+    out = _run("tutorial4_mle.py", tmp_path)
+    assert "start: diffuse" in out
+    assert "Q[0,0] =   1469.2" in out and "R[0,0] =  15098.5" in out  # published 1469.1, 15099
+    assert "Durbin & Koopman: 15099.0" in out and "95 % interval" in out
+    assert "'Q[1,1]': True" in out and "one-sided" in out  # the slope variance is at zero
+    assert "LR test, slope noise (Q[1,1] = 0 vs free): statistic" in out
+    assert "AIC" in out and "BIC" in out and "likelihood-ratio bound" in out
+    if importlib.util.find_spec("statsmodels") is not None:  # an optional comparison
+        assert "our log-likelihood at statsmodels' estimate" in out
+    assert _is_png(tmp_path / "tutorial4_nile.png")
+
+
+def test_tutorial4_runs_without_statsmodels(tmp_path):
+    out = _run("tutorial4_mle.py", tmp_path, without=["statsmodels", "statsmodels.api"])
+    assert "comparison skipped" in out and "statsmodels' estimate" not in out
+    assert "LR test" in out and _is_png(tmp_path / "tutorial4_nile.png")
+
+
 @pytest.mark.parametrize(
     "name",
     [
         "slide17.png",
         "tutorial1_whiteness.png",
         "tutorial2_estimate.png",
+        "tutorial4_nile.png",
         "accuracy_vs_n.png",
         "time_vs_n.png",
     ],
