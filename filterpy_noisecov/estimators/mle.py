@@ -522,15 +522,33 @@ def _observed_information(
     covariance = np.full((runs, k, k), np.nan)
     flat = np.zeros(runs, dtype=bool)
     for r in range(runs):
-        if not np.all(np.isfinite(info[r])):
-            flat[r] = True
-            continue
-        w, v = np.linalg.eigh(info[r])
-        if w[0] <= 1e-10 * abs(w[-1]):
-            flat[r] = True
-            continue
-        covariance[r] = (v / w) @ v.T
+        covariance[r], flat[r] = _inverse_information(info[r], at_zero[r])
     return _Uncertainty(info, covariance, flat)
+
+
+def _inverse_information(info: FloatArray, at_zero: BoolArray) -> tuple[FloatArray, bool]:
+    """The inverse information, and whether the free entries' information is singular.
+
+    When the whole matrix is positive definite it is simply inverted. Otherwise (an entry
+    at zero where the likelihood curves upward, so it has no Wald bound) the free entries
+    get the inverse of their own block, the conditional covariance given the zeros, and
+    the entries at zero stay NaN.
+    """
+    k = info.shape[0]
+    covariance = np.full((k, k), np.nan)
+    if not np.all(np.isfinite(info)):
+        return covariance, True
+    w, v = np.linalg.eigh(info)
+    if w[0] > 1e-10 * abs(w[-1]):
+        return (v / w) @ v.T, False
+    free = np.flatnonzero(~at_zero)
+    if free.size == k or free.size == 0:
+        return covariance, True
+    w, v = np.linalg.eigh(info[np.ix_(free, free)])
+    if w[0] <= 1e-10 * abs(w[-1]):
+        return covariance, True
+    covariance[np.ix_(free, free)] = (v / w) @ v.T
+    return covariance, False
 
 
 def _release_zeros(
@@ -919,6 +937,15 @@ def _notes(
         notes.append(
             f"{', '.join(which)} at zero{where}: the likelihood is highest there (the one-sided "
             "derivative at zero is negative); its confidence interval is one-sided, [0, upper]."
+        )
+    unbounded = zeros & ~np.isfinite(np.diagonal(uncertainty.covariance, axis1=1, axis2=2))
+    if np.any(unbounded & ~uncertainty.flat[:, None]):
+        which = [names[j] for j in np.flatnonzero(unbounded.any(axis=0))]
+        notes.append(
+            f"{', '.join(which)}: the likelihood curves upward at zero, so there is no Wald "
+            "bound (its upper limit is NaN); the other standard errors are those of the fit "
+            "with it at zero. A likelihood-ratio bound (refit with it fixed) is the honest "
+            "interval there."
         )
     if np.any(uncertainty.flat):
         where = "" if batch.single else f" in {int(uncertainty.flat.sum())} run(s)"
