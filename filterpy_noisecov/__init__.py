@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from . import exceptions
 from ._autocovariance import sample_autocovariance, theoretical_autocovariance
-from ._crlb import cramer_rao_bound
+from ._crlb import cramer_rao_bound, exact_cramer_rao_bound
 from ._estimate import METHODS, estimate
 from ._gain import SteadyStateGain, steady_state_gain
 from ._innovations import innovations
@@ -62,6 +62,7 @@ __all__ = [
     "estimate_cm_from_autocovariance",
     "estimate_statespace",
     "estimate_threeom",
+    "exact_cramer_rao_bound",
     "innovations",
     "sample_autocovariance",
     "simulate",
