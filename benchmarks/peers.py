@@ -2,6 +2,9 @@
 
 * statsmodels: an ``MLEModel`` with F, H (and G) fixed and Q, R free
   (Cholesky factors as parameters), fitted by its default optimiser.
+* statsmodels, structured: Q and R full (Cholesky), diagonal (log-variances), scalar
+  or fixed, with a noise input G, stationary or known initialisation; and its
+  log-likelihood at given Q, R (the cross-check of ours).
 * pykalman: ``KalmanFilter.em`` on the transition and observation covariances.
 """
 
@@ -79,3 +82,186 @@ def pykalman_em(
     kf = kf.em(z, n_iter=n_iter)
     seconds = time.perf_counter() - t0
     return np.array(kf.transition_covariance), np.array(kf.observation_covariance), seconds
+
+
+def _factor_parameters(structure: Any, size: int) -> int:
+    """How many unconstrained parameters a ``full``/``diagonal``/``scalar`` matrix takes."""
+    if isinstance(structure, str):
+        return {"full": size * (size + 1) // 2, "diagonal": size, "scalar": 1}[structure]
+    return 0  # a fixed matrix
+
+
+def _factor_matrix(structure: Any, size: int, params: np.ndarray) -> np.ndarray:
+    """Covariance from unconstrained parameters: Cholesky entries, log-variances, or fixed."""
+    if isinstance(structure, str):
+        if structure == "full":
+            L = np.zeros((size, size))
+            L[np.tril_indices(size)] = params
+            return L @ L.T
+        if structure == "diagonal":
+            return np.diag(np.exp(params))
+        if structure == "scalar":
+            return float(np.exp(params[0])) * np.eye(size)
+        raise ValueError(f"unknown structure {structure!r}: 'full', 'diagonal', 'scalar'")
+    return np.atleast_2d(np.asarray(structure, dtype=np.float64))
+
+
+def _factor_parameters_of(structure: Any, matrix: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_factor_matrix` (the structure's parameters of a covariance)."""
+    matrix = np.atleast_2d(np.asarray(matrix, dtype=np.float64))
+    size = matrix.shape[0]
+    if isinstance(structure, str):
+        if structure == "full":
+            return np.linalg.cholesky(matrix)[np.tril_indices(size)]
+        if structure == "diagonal":
+            return np.log(np.diag(matrix))
+        if structure == "scalar":
+            return np.array([np.log(np.trace(matrix) / size)])
+    return np.zeros(0)
+
+
+def statsmodels_noise_model(
+    z: np.ndarray,
+    F: np.ndarray,
+    G: np.ndarray,
+    H: np.ndarray,
+    *,
+    q_structure: Any = "full",
+    r_structure: Any = "full",
+    initialization: str = "stationary",
+    x0: np.ndarray | None = None,
+    P0: np.ndarray | None = None,
+    start: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Any:
+    """A statsmodels ``MLEModel`` with F, G (selection), H fixed and Q, R parametrised.
+
+    ``q_structure``/``r_structure``: ``"full"`` (Cholesky entries), ``"diagonal"``
+    (log-variances), ``"scalar"`` (one log-variance times the identity) or a fixed
+    matrix. ``initialization``: ``"stationary"`` (statsmodels' own, zero mean) or
+    ``"known"`` with ``x0``/``P0``. ``start``: ``(Q0, R0)``, default half the sample
+    variance of ``z`` for both.
+    """
+    import statsmodels.api as sm
+
+    F, G, H = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (F, G, H))
+    z = np.asarray(z, dtype=np.float64).reshape(len(z), -1)
+    n, g, p = F.shape[0], G.shape[1], H.shape[0]
+    kq, kr = _factor_parameters(q_structure, g), _factor_parameters(r_structure, p)
+    if start is None:
+        level = 0.5 * float(np.mean(np.var(z, axis=0)))
+        start = (level * np.eye(g), 0.5 * np.diag(np.var(z, axis=0)))
+    start_params = np.concatenate(
+        [_factor_parameters_of(q_structure, start[0]), _factor_parameters_of(r_structure, start[1])]
+    )
+    if initialization == "known":
+        init: dict[str, Any] = {
+            "initialization": "known",
+            "initial_state": np.zeros(n) if x0 is None else np.asarray(x0, dtype=np.float64),
+            "initial_state_cov": np.asarray(P0, dtype=np.float64),
+        }
+    elif initialization == "stationary":
+        init = {"initialization": "stationary"}
+    else:
+        raise ValueError(f"initialization {initialization!r}: 'stationary' or 'known'")
+
+    class StructuredNoise(sm.tsa.statespace.MLEModel):  # type: ignore[misc]
+        def __init__(self, endog: np.ndarray) -> None:
+            super().__init__(endog, k_states=n, k_posdef=g, **init)
+            self["design"], self["transition"], self["selection"] = H, F, G
+            self.k_q = kq
+
+        @property
+        def param_names(self) -> list[str]:
+            return [f"q{i}" for i in range(kq)] + [f"r{i}" for i in range(kr)]
+
+        @property
+        def start_params(self) -> np.ndarray:
+            return start_params
+
+        def update(self, params: np.ndarray, **kwargs: Any) -> None:
+            params = super().update(params, **kwargs)
+            self["state_cov"] = _factor_matrix(q_structure, g, params[:kq])
+            self["obs_cov"] = _factor_matrix(r_structure, p, params[kq:])
+
+    model = StructuredNoise(z)
+    model.q_structure, model.r_structure = q_structure, r_structure
+    return model
+
+
+def statsmodels_structured_mle(
+    z: np.ndarray,
+    F: np.ndarray,
+    G: np.ndarray,
+    H: np.ndarray,
+    *,
+    q_structure: Any = "full",
+    r_structure: Any = "full",
+    initialization: str = "stationary",
+    x0: np.ndarray | None = None,
+    P0: np.ndarray | None = None,
+    start: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """statsmodels' MLE of structured Q, R for one log, by its default ``fit(disp=False)``.
+
+    Returns ``Q``, ``R``, ``log_likelihood`` (``res.llf``), ``seconds`` (model
+    construction and fit), ``converged`` (``res.mle_retvals['converged']``) and
+    ``n_iterations``.
+    """
+    t0 = time.perf_counter()
+    model = statsmodels_noise_model(
+        z,
+        F,
+        G,
+        H,
+        q_structure=q_structure,
+        r_structure=r_structure,
+        initialization=initialization,
+        x0=x0,
+        P0=P0,
+        start=start,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = model.fit(disp=False)
+    seconds = time.perf_counter() - t0
+    kq = model.k_q
+    g, p = model.ssm.k_posdef, model.k_endog
+    retvals = getattr(res, "mle_retvals", None) or {}
+    return {
+        "Q": _factor_matrix(q_structure, g, np.asarray(res.params)[:kq]),
+        "R": _factor_matrix(r_structure, p, np.asarray(res.params)[kq:]),
+        "log_likelihood": float(res.llf),
+        "seconds": seconds,
+        "converged": bool(retvals.get("converged", False)),
+        "n_iterations": retvals.get("iterations"),
+    }
+
+
+def statsmodels_loglike(
+    z: np.ndarray,
+    F: np.ndarray,
+    G: np.ndarray,
+    H: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    *,
+    initialization: str = "stationary",
+    x0: np.ndarray | None = None,
+    P0: np.ndarray | None = None,
+) -> float:
+    """statsmodels' exact Gaussian log-likelihood (``model.loglike``) of ``z`` at Q, R."""
+    model = statsmodels_noise_model(
+        z,
+        F,
+        G,
+        H,
+        q_structure=np.atleast_2d(Q),
+        r_structure=np.atleast_2d(R),
+        initialization=initialization,
+        x0=x0,
+        P0=P0,
+        start=(np.atleast_2d(Q), np.atleast_2d(R)),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return float(model.loglike(np.zeros(0)))
