@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_accuracy
 import bench_cm
 import bench_floor
+import bench_mle
 import bench_peers
 import bench_scale
 import bench_threeom
@@ -35,6 +36,7 @@ BENCHMARKS = {
     "scale": bench_scale,
     "tuning": bench_tuning,
     "floor": bench_floor,
+    "mle": bench_mle,
     "floor_threeom": floor_threeom,
     "floor_design": floor_design,
     "floor_psd": floor_psd,
