@@ -107,6 +107,24 @@ def stationary_covariance(model: LinearModel, Q: np.ndarray) -> np.ndarray:
     return np.asarray(scipy.linalg.solve_discrete_lyapunov(model.F, G @ Q @ G.T))
 
 
+def polish(z: np.ndarray, model: LinearModel, est: Any, **options: Any) -> dict[str, Any] | None:
+    """statsmodels started at our optimum: how far it moves and what it gains.
+
+    None when our optimum is on the boundary (a zero variance has no log or Cholesky
+    parameters to start statsmodels from).
+    """
+    Q, R = np.asarray(est.Q), np.asarray(est.R)
+    if min(np.linalg.eigvalsh(Q)[0], np.linalg.eigvalsh(R)[0]) <= 0:
+        return None
+    sm = statsmodels_structured_mle(z, model.F, model.G, model.H, start=(Q, R), **options)
+    return {
+        "rel_move_Q": _rel(sm["Q"], Q),
+        "rel_move_R": _rel(sm["R"], R),
+        "loglike_gain": sm["log_likelihood"] - float(np.asarray(est.log_likelihood)),
+        "converged": sm["converged"],
+    }
+
+
 # --- a. the seed experiment -----------------------------------------------------------------
 
 
@@ -225,6 +243,7 @@ def long_log(quick: bool, available: bool) -> dict[str, Any]:
     ll = float(np.asarray(est.log_likelihood))
     ours_at_sm = our_loglike(model, sm["Q"], sm["R"], z, x0=ex.x0, P0=ex.P0)
     sm_at_ours = statsmodels_loglike(z, F, G, H, np.asarray(est.Q), np.asarray(est.R), **known)
+    polished = polish(z, model, est, q_structure="scalar", r_structure="scalar", **known)
     out["mle"] = {
         "seconds": seconds,
         "Q": q,
@@ -233,6 +252,7 @@ def long_log(quick: bool, available: bool) -> dict[str, Any]:
         "converged": bool(np.all(est.converged)),
         "n_evaluations": int(np.max(est.n_evaluations)),
     }
+    out["statsmodels_from_ours"] = polished
     out["speedup_vs_statsmodels"] = sm["seconds"] / seconds
     out["rel_diff_Q"] = abs(q / sm["Q"][0, 0] - 1)
     out["rel_diff_R"] = abs(r / sm["R"][0, 0] - 1)
@@ -308,6 +328,14 @@ def random_systems(quick: bool, available: bool) -> dict[str, Any]:
             )
             ll = float(np.asarray(est.log_likelihood))
             ours_at_sm = our_loglike(model, sm["Q"], sm["R"], z)
+            polished = polish(
+                z,
+                model,
+                est,
+                q_structure="diagonal",
+                r_structure=r_kind,
+                initialization="stationary",
+            )
             row.update(
                 {
                     "mle_converged": bool(np.all(est.converged)),
@@ -316,6 +344,7 @@ def random_systems(quick: bool, available: bool) -> dict[str, Any]:
                     "rel_diff_R": _rel(est.R, sm["R"]),
                     "loglike_gain_over_statsmodels": ll - sm["log_likelihood"],
                     "rel_diff_loglike_same_point": abs(ours_at_sm / sm["log_likelihood"] - 1),
+                    "statsmodels_from_ours": polished,
                 }
             )
         rows.append(row)
@@ -337,6 +366,15 @@ def random_systems(quick: bool, available: bool) -> dict[str, Any]:
         ]
         out["well_determined_both_converged"] = len(sharp)
         out["max_rel_param_diff_well_determined"] = float(max(sharp)) if sharp else None
+        polished = [r["statsmodels_from_ours"] for r in rows if r["statsmodels_from_ours"]]
+        out["max_statsmodels_move_from_ours"] = (
+            float(max(max(p["rel_move_Q"], p["rel_move_R"]) for p in polished))
+            if polished
+            else None
+        )
+        out["max_statsmodels_gain_from_ours"] = (
+            float(max(p["loglike_gain"] for p in polished)) if polished else None
+        )
         out["max_rel_diff_loglike_same_point"] = float(
             max(r["rel_diff_loglike_same_point"] for r in rows)
         )
@@ -490,6 +528,13 @@ def run(quick: bool = False) -> dict[str, Any]:
 # --- Markdown ------------------------------------------------------------------------------------
 
 
+def _polished(row: dict[str, Any] | None) -> str:
+    if row is None:
+        return "n/a (boundary)"
+    move = max(row["rel_move_Q"], row["rel_move_R"])
+    return f"{move:.1e}, {row['loglike_gain']:+.1e}"
+
+
 def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.1e}"
 
@@ -566,7 +611,9 @@ def markdown(result: dict[str, Any]) -> str:
         f"{lg['rel_diff_loglike_same_point']:.1e} (target 1e-6) "
         f"{_mark(lg['rel_diff_loglike_at_optima'] <= 1e-6)}; parameters by "
         f"{max(lg['rel_diff_Q'], lg['rel_diff_R']):.1e} (target 1e-4) "
-        f"{_mark(max(lg['rel_diff_Q'], lg['rel_diff_R']) <= 1e-4)}.",
+        f"{_mark(max(lg['rel_diff_Q'], lg['rel_diff_R']) <= 1e-4)}. statsmodels started at "
+        f"our optimum: {_polished(lg['statsmodels_from_ours'])} (relative move, log-likelihood "
+        "gain).",
     ]
     rs = result["random_systems"]
     lines += [
@@ -575,8 +622,8 @@ def markdown(result: dict[str, Any]) -> str:
         "initialisation",
         "",
         "| seed | n | p | R | rel. diff Q | rel. diff R | loglike ours - sm | ll same point "
-        "| CRLB rel. SE | converged (ours / sm, it.) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| CRLB rel. SE | converged (ours / sm, it.) | sm from ours: move, ll gain |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rs["systems"]:
         lines.append(
@@ -584,7 +631,7 @@ def markdown(result: dict[str, Any]) -> str:
             f"{r['rel_diff_R']:.1e} | {r['loglike_gain_over_statsmodels']:+.1e} | "
             f"{r['rel_diff_loglike_same_point']:.1e} | {r['crlb_max_rel_se']:.2f} | "
             f"{r['mle_converged']} / {r['statsmodels_converged']} "
-            f"({r['statsmodels_iterations']}) |"
+            f"({r['statsmodels_iterations']}) | {_polished(r['statsmodels_from_ours'])} |"
         )
     worst = rs["max_rel_param_diff_both_converged"]
     lines += [
@@ -595,6 +642,9 @@ def markdown(result: dict[str, Any]) -> str:
         f"{_mark(worst is not None and worst <= 1e-4)}; on the "
         f"{rs['well_determined_both_converged']} well-determined ones (Whittle CRLB relative SE "
         f"< {WELL_DETERMINED}) the worst is {_fmt(rs['max_rel_param_diff_well_determined'])}; "
+        "statsmodels started at our optimum moves by (relative, worst) "
+        f"{_fmt(rs['max_statsmodels_move_from_ours'])} and gains at most "
+        f"{_fmt(rs['max_statsmodels_gain_from_ours'])} in log-likelihood; "
         "log-likelihoods at the same point "
         f"agree to {rs['max_rel_diff_loglike_same_point']:.1e} relative.",
         "",
