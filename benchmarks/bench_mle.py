@@ -15,7 +15,11 @@
   with a noise input G: how often the nominal 95 % intervals cover the truth.
 
 statsmodels is fitted by its default ``fit(disp=False)`` from the same start
-as ours; its convergence flag is reported beside every comparison.
+as ours; its convergence flag is reported beside every comparison. Its default
+optimiser stops while the log-likelihood can still rise by 1e-7 .. 1e-5, which on
+flat likelihoods moves the parameters by more than 1e-4, so the random systems are
+also compared with statsmodels' likelihood polished by Nelder-Mead from its optimum
+(``peers.statsmodels_polished_mle``, nothing of this package involved).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-from peers import statsmodels_loglike, statsmodels_structured_mle
+from peers import statsmodels_loglike, statsmodels_polished_mle, statsmodels_structured_mle
 
 import filterpy_noisecov
 from filterpy_noisecov import (
@@ -328,13 +332,16 @@ def random_systems(quick: bool, available: bool) -> dict[str, Any]:
             )
             ll = float(np.asarray(est.log_likelihood))
             ours_at_sm = our_loglike(model, sm["Q"], sm["R"], z)
-            polished = polish(
+            tight = statsmodels_polished_mle(
                 z,
-                model,
-                est,
+                model.F,
+                model.G,
+                model.H,
+                start=(sm["Q"], sm["R"]),
                 q_structure="diagonal",
                 r_structure=r_kind,
                 initialization="stationary",
+                max_evaluations=2_000 if quick else 20_000,
             )
             row.update(
                 {
@@ -344,7 +351,14 @@ def random_systems(quick: bool, available: bool) -> dict[str, Any]:
                     "rel_diff_R": _rel(est.R, sm["R"]),
                     "loglike_gain_over_statsmodels": ll - sm["log_likelihood"],
                     "rel_diff_loglike_same_point": abs(ours_at_sm / sm["log_likelihood"] - 1),
-                    "statsmodels_from_ours": polished,
+                    "polished": {
+                        "rel_diff_Q": _rel(est.Q, tight["Q"]),
+                        "rel_diff_R": _rel(est.R, tight["R"]),
+                        "loglike_gain": ll - tight["log_likelihood"],
+                        "converged": tight["converged"],
+                        "n_evaluations": tight["n_iterations"],
+                        "seconds": tight["seconds"],
+                    },
                 }
             )
         rows.append(row)
@@ -366,14 +380,13 @@ def random_systems(quick: bool, available: bool) -> dict[str, Any]:
         ]
         out["well_determined_both_converged"] = len(sharp)
         out["max_rel_param_diff_well_determined"] = float(max(sharp)) if sharp else None
-        polished = [r["statsmodels_from_ours"] for r in rows if r["statsmodels_from_ours"]]
-        out["max_statsmodels_move_from_ours"] = (
-            float(max(max(p["rel_move_Q"], p["rel_move_R"]) for p in polished))
-            if polished
-            else None
-        )
-        out["max_statsmodels_gain_from_ours"] = (
-            float(max(p["loglike_gain"] for p in polished)) if polished else None
+        polished = [r["polished"] for r in both if r["polished"]["converged"]]
+        pdiffs = [max(p["rel_diff_Q"], p["rel_diff_R"]) for p in polished]
+        out["polished_converged_both_converged"] = len(polished)
+        out["max_rel_param_diff_polished"] = float(max(pdiffs)) if pdiffs else None
+        out["within_rtol_polished"] = int(sum(d <= TARGETS["parameter_rtol"] for d in pdiffs))
+        out["min_loglike_gain_over_polished"] = (
+            float(min(p["loglike_gain"] for p in polished)) if polished else None
         )
         out["max_rel_diff_loglike_same_point"] = float(
             max(r["rel_diff_loglike_same_point"] for r in rows)
@@ -528,11 +541,17 @@ def run(quick: bool = False) -> dict[str, Any]:
 # --- Markdown ------------------------------------------------------------------------------------
 
 
-def _polished(row: dict[str, Any] | None) -> str:
+def _restart(row: dict[str, Any] | None) -> str:
     if row is None:
         return "n/a (boundary)"
     move = max(row["rel_move_Q"], row["rel_move_R"])
     return f"{move:.1e}, {row['loglike_gain']:+.1e}"
+
+
+def _polished(row: dict[str, Any]) -> str:
+    diff = max(row["rel_diff_Q"], row["rel_diff_R"])
+    flag = "" if row["converged"] else " (NM not converged)"
+    return f"{diff:.1e}, {row['loglike_gain']:+.1e}{flag}"
 
 
 def _fmt(value: float | None) -> str:
@@ -612,7 +631,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"{_mark(lg['rel_diff_loglike_at_optima'] <= 1e-6)}; parameters by "
         f"{max(lg['rel_diff_Q'], lg['rel_diff_R']):.1e} (target 1e-4) "
         f"{_mark(max(lg['rel_diff_Q'], lg['rel_diff_R']) <= 1e-4)}. statsmodels started at "
-        f"our optimum: {_polished(lg['statsmodels_from_ours'])} (relative move, log-likelihood "
+        f"our optimum: {_restart(lg['statsmodels_from_ours'])} (relative move, log-likelihood "
         "gain).",
     ]
     rs = result["random_systems"]
@@ -622,7 +641,7 @@ def markdown(result: dict[str, Any]) -> str:
         "initialisation",
         "",
         "| seed | n | p | R | rel. diff Q | rel. diff R | loglike ours - sm | ll same point "
-        "| CRLB rel. SE | converged (ours / sm, it.) | sm from ours: move, ll gain |",
+        "| CRLB rel. SE | converged (ours / sm, it.) | vs polished sm: rel. diff, ll gain |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rs["systems"]:
@@ -631,7 +650,7 @@ def markdown(result: dict[str, Any]) -> str:
             f"{r['rel_diff_R']:.1e} | {r['loglike_gain_over_statsmodels']:+.1e} | "
             f"{r['rel_diff_loglike_same_point']:.1e} | {r['crlb_max_rel_se']:.2f} | "
             f"{r['mle_converged']} / {r['statsmodels_converged']} "
-            f"({r['statsmodels_iterations']}) | {_polished(r['statsmodels_from_ours'])} |"
+            f"({r['statsmodels_iterations']}) | {_polished(r['polished'])} |"
         )
     worst = rs["max_rel_param_diff_both_converged"]
     lines += [
@@ -642,9 +661,11 @@ def markdown(result: dict[str, Any]) -> str:
         f"{_mark(worst is not None and worst <= 1e-4)}; on the "
         f"{rs['well_determined_both_converged']} well-determined ones (Whittle CRLB relative SE "
         f"< {WELL_DETERMINED}) the worst is {_fmt(rs['max_rel_param_diff_well_determined'])}; "
-        "statsmodels started at our optimum moves by (relative, worst) "
-        f"{_fmt(rs['max_statsmodels_move_from_ours'])} and gains at most "
-        f"{_fmt(rs['max_statsmodels_gain_from_ours'])} in log-likelihood; "
+        "against statsmodels' likelihood polished by Nelder-Mead (converged on "
+        f"{rs['polished_converged_both_converged']} of those), "
+        f"{rs['within_rtol_polished']} agree within 1e-4 (worst "
+        f"{_fmt(rs['max_rel_param_diff_polished'])}; our log-likelihood minus the polished "
+        f"one >= {_fmt(rs['min_loglike_gain_over_polished'])}); "
         "log-likelihoods at the same point "
         f"agree to {rs['max_rel_diff_loglike_same_point']:.1e} relative.",
         "",

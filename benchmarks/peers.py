@@ -44,7 +44,9 @@ def statsmodels_mle(
 
         def update(self, params: np.ndarray, **kwargs: Any) -> None:
             params = super().update(params, **kwargs)
-            Lq, Lr = np.zeros((n, n)), np.zeros((p, p))
+            # the dtype follows params: statsmodels' score is a complex-step derivative
+            dtype = np.result_type(params, np.float64)
+            Lq, Lr = np.zeros((n, n), dtype=dtype), np.zeros((p, p), dtype=dtype)
             Lq[iq], Lr[ir] = params[: len(iq[0])], params[len(iq[0]) :]
             self["state_cov"], self["obs_cov"] = Lq @ Lq.T, Lr @ Lr.T
 
@@ -95,7 +97,8 @@ def _factor_matrix(structure: Any, size: int, params: np.ndarray) -> np.ndarray:
     """Covariance from unconstrained parameters: Cholesky entries, log-variances, or fixed."""
     if isinstance(structure, str):
         if structure == "full":
-            L = np.zeros((size, size))
+            # the dtype follows params: statsmodels' score is a complex-step derivative
+            L = np.zeros((size, size), dtype=np.result_type(params, np.float64))
             L[np.tril_indices(size)] = params
             return L @ L.T
         if structure == "diagonal":
@@ -265,3 +268,66 @@ def statsmodels_loglike(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return float(model.loglike(np.zeros(0)))
+
+
+def statsmodels_polished_mle(
+    z: np.ndarray,
+    F: np.ndarray,
+    G: np.ndarray,
+    H: np.ndarray,
+    *,
+    start: tuple[np.ndarray, np.ndarray],
+    q_structure: Any = "full",
+    r_structure: Any = "full",
+    initialization: str = "stationary",
+    x0: np.ndarray | None = None,
+    P0: np.ndarray | None = None,
+    max_evaluations: int = 20_000,
+) -> dict[str, Any]:
+    """statsmodels' log-likelihood maximised tightly by Nelder-Mead from ``start``.
+
+    A derivative-free reference optimum (``xatol=1e-9``, ``fatol=1e-12``, adaptive
+    simplex): started at statsmodels' own ``fit`` result it removes the stopping
+    error of its default optimiser, without using anything of this package.
+    Returns the keys of :func:`statsmodels_structured_mle` (``n_iterations``:
+    log-likelihood evaluations).
+    """
+    import scipy.optimize
+
+    model = statsmodels_noise_model(
+        z,
+        F,
+        G,
+        H,
+        q_structure=q_structure,
+        r_structure=r_structure,
+        initialization=initialization,
+        x0=x0,
+        P0=P0,
+        start=start,
+    )
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = scipy.optimize.minimize(
+            lambda x: -model.loglike(x),
+            model.start_params,
+            method="Nelder-Mead",
+            options={
+                "xatol": 1e-9,
+                "fatol": 1e-12,
+                "maxiter": max_evaluations,
+                "maxfev": max_evaluations,
+                "adaptive": True,
+            },
+        )
+    seconds = time.perf_counter() - t0
+    kq, g, p = model.k_q, model.ssm.k_posdef, model.k_endog
+    return {
+        "Q": _factor_matrix(q_structure, g, res.x[:kq]),
+        "R": _factor_matrix(r_structure, p, res.x[kq:]),
+        "log_likelihood": float(-res.fun),
+        "seconds": seconds,
+        "converged": bool(res.success),
+        "n_iterations": int(res.nfev),
+    }
