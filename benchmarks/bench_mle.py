@@ -4,8 +4,9 @@
   and variance of the MLE against the exact finite-sample Cramér-Rao bound
   (known P0 = 0.1), CM(K = 0.2) on the same runs, and the wall time of the
   batched MLE against statsmodels timed on a sample of runs and extrapolated.
-* **long log**: one scalar log of N = 10^5: time, log-likelihood and parameters
-  against statsmodels, and the two log-likelihoods at the same (Q, R).
+* **long log**: one scalar log of N = 10^5: time (best of 3 fits each),
+  log-likelihood and parameters against statsmodels, and the two
+  log-likelihoods at the same (Q, R).
 * **random systems**: stable systems (n <= 3, p <= 2, Q diagonal, R full or
   diagonal, N = 2000, stationary initialisation) against statsmodels.
 * **real series**: sunspots (AR(2) plus noise) and US inflation (macrodata,
@@ -56,6 +57,9 @@ TARGETS = {
     "parameter_rtol": 1e-4,
     "coverage_range": (0.92, 0.98),
 }
+#: The long log is timed best of this many fits, ours and statsmodels' alike.
+REPEATS = 3
+
 #: Systems whose largest Cramér-Rao relative standard error is below this are "well
 #: determined": elsewhere the likelihood is so flat that optimisers stop far apart.
 WELL_DETERMINED = 0.5
@@ -227,9 +231,14 @@ def long_log(quick: bool, available: bool) -> dict[str, Any]:
     n = 10_000 if quick else 100_000
     z = simulate(model, ex.Q, ex.R, n, x0=ex.x0, P0=ex.P0, rng=12)
     known = {"initialization": "known", "x0": ex.x0, "P0": ex.P0}
-    sm = statsmodels_structured_mle(z, F, G, H, q_structure="scalar", r_structure="scalar", **known)
+    fits = [
+        statsmodels_structured_mle(z, F, G, H, q_structure="scalar", r_structure="scalar", **known)
+        for _ in range(REPEATS)
+    ]
+    sm = min(fits, key=lambda row: row["seconds"])
     out: dict[str, Any] = {
         "n_samples": n,
+        "repeats": REPEATS,
         "statsmodels": {
             "seconds": sm["seconds"],
             "Q": float(sm["Q"][0, 0]),
@@ -242,7 +251,9 @@ def long_log(quick: bool, available: bool) -> dict[str, Any]:
     if not available:
         return out
     ours(model, z[:1000], x0=ex.x0, P0=ex.P0)  # warm-up
-    est, seconds = ours(model, z, x0=ex.x0, P0=ex.P0)
+    est, seconds = min(
+        (ours(model, z, x0=ex.x0, P0=ex.P0) for _ in range(REPEATS)), key=lambda pair: pair[1]
+    )
     q, r = float(np.asarray(est.Q)[0, 0]), float(np.asarray(est.R)[0, 0])
     ll = float(np.asarray(est.log_likelihood))
     ours_at_sm = our_loglike(model, sm["Q"], sm["R"], z, x0=ex.x0, P0=ex.P0)
