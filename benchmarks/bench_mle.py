@@ -3,15 +3,17 @@
 * **seed**: the SYSID 2009 system, N = 401, 10^4 runs batched (quick: 500): mean
   and variance of the MLE against the exact finite-sample Cramér-Rao bound
   (known P0 = 0.1), CM(K = 0.2) on the same runs, and the wall time of the
-  batched MLE against statsmodels timed on a sample of runs and extrapolated.
+  batched MLE (best of two) against statsmodels timed on a sample of runs and
+  extrapolated (from the total and, robust to load spikes, from the median fit).
 * **long log**: one scalar log of N = 10^5: time (best of 3 fits each),
   log-likelihood and parameters against statsmodels, and the two
   log-likelihoods at the same (Q, R).
 * **random systems**: stable systems (n <= 3, p <= 2, Q diagonal, R full or
   diagonal, N = 2000, stationary initialisation) against statsmodels.
-* **real series**: sunspots (AR(2) plus noise) and US inflation (macrodata,
-  AR(1) plus noise), F from a statsmodels SARIMAX fit with measurement error,
-  then Q, R with F fixed against statsmodels (and SARIMAX's own joint fit).
+* **real series** (best of 3 fits each): sunspots (AR(2) plus noise) and US
+  inflation (macrodata, AR(1) plus noise), F from a statsmodels SARIMAX fit with
+  measurement error, then Q, R with F fixed against statsmodels (and SARIMAX's
+  own joint fit).
 * **coverage**: two constant-velocity axes (F scaled by 0.98 to be stationary)
   with a noise input G: how often the nominal 95 % intervals cover the truth.
 
@@ -188,13 +190,19 @@ def seed_experiment(quick: bool, available: bool) -> dict[str, Any]:
         "timed_runs": n_sm,
         "seconds_timed": sm_seconds,
         "seconds_extrapolated_to_10000": sm_seconds / n_sm * 10_000,
+        # the median fit, robust to another process's load spikes during the sample
+        "seconds_median_extrapolated_to_10000": float(
+            np.median([row["seconds"] for row in sm_rows]) * 10_000
+        ),
         "converged": int(sum(row["converged"] for row in sm_rows)),
         "mean_iterations": float(np.mean([row["n_iterations"] or 0 for row in sm_rows])),
     }
     if not available:
         return out
     _quiet(lambda: estimate(model, z[:2], method="mle", x0=ex.x0, P0=ex.P0))  # warm-up
-    est, seconds = ours(model, z, x0=ex.x0, P0=ex.P0)
+    est, seconds = min(
+        (ours(model, z, x0=ex.x0, P0=ex.P0) for _ in range(2)), key=lambda pair: pair[1]
+    )  # best of two batched fits
     Q, R = np.asarray(est.Q)[:, 0, 0], np.asarray(est.R)[:, 0, 0]
     converged = np.asarray(est.converged, dtype=bool).reshape(runs)
     ll = np.asarray(est.log_likelihood, dtype=np.float64).reshape(runs)
@@ -218,6 +226,9 @@ def seed_experiment(quick: bool, available: bool) -> dict[str, Any]:
     }
     out["speedup_vs_statsmodels_extrapolated"] = (
         out["statsmodels"]["seconds_extrapolated_to_10000"] / ours_per_10000
+    )
+    out["speedup_vs_statsmodels_median_extrapolated"] = (
+        out["statsmodels"]["seconds_median_extrapolated_to_10000"] / ours_per_10000
     )
     return out
 
@@ -435,8 +446,14 @@ def real_series(available: bool) -> dict[str, Any]:
         model = LinearModel(F, H, G=G)
         z = y[:, None]
         start = (np.eye(1) * 0.5 * y.var(), np.eye(1) * 0.5 * y.var())
-        smr = statsmodels_structured_mle(
-            z, F, G, H, q_structure="scalar", r_structure="scalar", start=start
+        smr = min(
+            (
+                statsmodels_structured_mle(
+                    z, F, G, H, q_structure="scalar", r_structure="scalar", start=start
+                )
+                for _ in range(REPEATS)
+            ),
+            key=lambda row: row["seconds"],
         )
         row: dict[str, Any] = {
             "n_samples": len(y),
@@ -456,7 +473,13 @@ def real_series(available: bool) -> dict[str, Any]:
             },
         }
         if available:
-            est, seconds = ours(model, z, Q0=start[0], R0=start[1], initialization="stationary")
+            est, seconds = min(
+                (
+                    ours(model, z, Q0=start[0], R0=start[1], initialization="stationary")
+                    for _ in range(REPEATS)
+                ),
+                key=lambda pair: pair[1],
+            )
             row["mle"] = {
                 "Q": float(np.asarray(est.Q)[0, 0]),
                 "R": float(np.asarray(est.R)[0, 0]),
@@ -604,7 +627,11 @@ def markdown(result: dict[str, Any]) -> str:
     mle = s["mle"]
     ratio_ok = max(mle["Q"]["var_over_crlb"], mle["R"]["var_over_crlb"]) <= 1.03
     bias_ok = max(abs(mle["Q"]["bias_in_se"]), abs(mle["R"]["bias_in_se"])) <= 3
-    speed = s["speedup_vs_statsmodels_extrapolated"]
+    total, median = (
+        s["speedup_vs_statsmodels_extrapolated"],
+        s["speedup_vs_statsmodels_median_extrapolated"],
+    )
+    speed = min(total, median)
     cmp = mle["vs_statsmodels_on_timed_runs"]
     lines += [
         "",
@@ -617,7 +644,9 @@ def markdown(result: dict[str, Any]) -> str:
         f"gain over statsmodels {cmp['min_loglike_gain_over_statsmodels']:.1e} .. "
         f"{cmp['max_loglike_gain_over_statsmodels']:.1e}.",
         f"Targets: var / CRLB <= 1.03 {_mark(ratio_ok)}; means within 3 SE "
-        f"{_mark(bias_ok)}; batched MLE {speed:.0f}x faster than statsmodels over 10^4 runs "
+        f"{_mark(bias_ok)}; batched MLE {total:.0f}x (from the median statsmodels fit: "
+        f"{median:.0f}x) "
+        "faster than statsmodels over 10^4 runs "
         f"(extrapolated{', ours too' if mle['seconds_extrapolated'] else ''}; target >= 10x) "
         f"{_mark(speed >= 10)}.",
     ]
