@@ -4,6 +4,7 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
 
 from filterpy_noisecov import (
     DataError,
@@ -24,6 +25,7 @@ from filterpy_noisecov._likelihood import (
 )
 from filterpy_noisecov.estimators.mle import _log_parametrisation
 from filterpy_noisecov.examples import seed_example
+from filterpy_noisecov.testing import strategies as nst
 
 from .helpers import readonly_copy
 
@@ -293,8 +295,11 @@ def test_inputs_are_not_mutated_also_on_failure():
 def test_clear_errors():
     unstable = LinearModel([[1.0]], [[1.0]])
     z = np.cumsum(np.random.default_rng(0).standard_normal(200))
-    with pytest.raises(ModelError, match="P0="):
-        estimate(unstable, z, method="mle", Q0=1.0, R0=1.0)
+    with pytest.raises(ModelError, match="initialization='diffuse'"):
+        estimate(unstable, z, method="mle", initialization="stationary")
+    hidden = LinearModel([[1.0, 0.0], [0.0, 0.5]], [[0.0, 1.0]])
+    with pytest.raises(ModelError, match="every unstable mode of F to show"):
+        log_likelihood(hidden, np.eye(2), 1.0, z)
     stable = LinearModel([[0.5]], [[1.0]])
     with pytest.raises(ModelError, match="drop one of them"):
         estimate(stable, z, method="mle", P0=1.0, initialization="stationary")
@@ -306,3 +311,144 @@ def test_clear_errors():
         estimate(stable, np.full(50, np.nan), method="mle", Q0=1.0, R0=1.0)
     with pytest.raises(DataError, match="infinite"):
         estimate(stable, np.r_[z[:10], np.inf], method="mle", Q0=1.0, R0=1.0)
+
+
+#: Annual flow of the Nile at Aswan, 1871-1970 (10^8 m^3), the series of Durbin & Koopman's
+#: book, whose local-level MLE (exact diffuse start) is sigma2_eps = 15099, sigma2_eta = 1469.1.
+NILE = np.array(
+    [1120, 1160, 963, 1210, 1160, 1160, 813, 1230, 1370, 1140, 995, 935, 1110, 994, 1020, 960,
+     1180, 799, 958, 1140, 1100, 1210, 1150, 1250, 1260, 1220, 1030, 1100, 774, 840, 874, 694,
+     940, 833, 701, 916, 692, 1020, 1050, 969, 831, 726, 456, 824, 702, 1120, 1100, 832, 764,
+     821, 768, 845, 864, 862, 698, 845, 744, 796, 1040, 759, 781, 865, 845, 944, 984, 897, 822,
+     1010, 771, 676, 649, 846, 812, 742, 801, 1040, 860, 874, 848, 890, 744, 749, 838, 1050,
+     918, 986, 797, 923, 975, 815, 1020, 906, 901, 1170, 912, 746, 919, 718, 714, 740],
+    dtype=float,
+)  # fmt: skip
+LOCAL_LEVEL = LinearModel([[1.0]], [[1.0]])
+LOCAL_TREND = LinearModel([[1.0, 1.0], [0.0, 1.0]], [[1.0, 0.0]])
+
+
+@pytest.mark.parametrize("model", [LOCAL_LEVEL, LOCAL_TREND], ids=["level", "trend"])
+def test_diffuse_start_is_the_limit_of_a_wide_prior(model):
+    """log L_diffuse = lim (log L(P0 = kappa I) + d/2 log kappa): the error falls like 1/kappa."""
+    Q = np.diag([1469.1, 20.0][: model.n_noise])
+    d = model.n_states
+    exact = log_likelihood(model, Q, 15099.0, NILE)
+    errors = [
+        log_likelihood(model, Q, 15099.0, NILE, P0=kappa * np.eye(d))
+        + 0.5 * d * np.log(kappa)
+        - exact
+        for kappa in (1e8, 1e10)
+    ]
+    assert abs(errors[1]) < 1e-3 and abs(errors[0] / errors[1] - 100) < 5
+
+
+def test_diffuse_score_equals_central_differences():
+    pq, pr, theta = _noise(
+        LOCAL_TREND, np.diag([1469.1, 20.0]), 15099.0, NoiseStructure(Q="diagonal")
+    )
+    from filterpy_noisecov._likelihood import diffuse_start
+
+    def run(th):
+        kq = pq.n_parameters
+        Q, dQ = pq.evaluate(th[None, :kq])
+        R, dR = pr.evaluate(th[None, kq:])
+        dQf = np.concatenate([dQ, np.zeros((1, 1, 2, 2))], axis=1)
+        dRf = np.concatenate([np.zeros((1, 2, 1, 1)), dR], axis=1)
+        noise = NoiseDerivatives(Q, R, dQf, dRf)
+        start = diffuse_start(LOCAL_TREND, np.zeros((1, 2)), noise)
+        return likelihood_pass(
+            LOCAL_TREND, NILE[None, :, None], np.zeros((1, 100, 0)), start, noise
+        )
+
+    out = run(theta)
+    h = 1e-6
+    numeric = [
+        (run(theta + h * e).log_likelihood[0] - run(theta - h * e).log_likelihood[0]) / (2 * h)
+        for e in np.eye(3)
+    ]
+    np.testing.assert_allclose(out.score[0], numeric, rtol=1e-6, atol=1e-6 * np.abs(numeric).max())
+
+
+def test_nile_local_level_reproduces_the_published_maximum():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Q's standard error is 87 % of it: a ShortLogWarning
+        est = estimate(LOCAL_LEVEL, NILE, method="mle")
+    assert est.options["initialization"] == "diffuse" and est.converged
+    assert est.R[0, 0] == pytest.approx(15099.0, rel=2e-4)
+    assert est.Q[0, 0] == pytest.approx(1469.1, rel=2e-4)
+
+
+def test_tune_a_filterpy_filter_by_maximum_likelihood_without_touching_it():
+    from filterpy.common import Q_discrete_white_noise
+    from filterpy.kalman import KalmanFilter
+
+    from filterpy_noisecov import tune
+
+    F = 0.99 * np.array([[1.0, 1.0], [0.0, 1.0]])
+    true_Q = Q_discrete_white_noise(2, 1.0, 0.5)
+    z = simulate(LinearModel(F, [[1.0, 0.0]]), true_Q, 1.0, 3000, rng=15)
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.F, kf.H = F.copy(), np.array([[1.0, 0.0]])
+    kf.Q, kf.R, kf.P = true_Q / 10, np.array([[10.0]]), np.eye(2) * 10
+    before = {name: np.array(getattr(kf, name)) for name in ("F", "H", "Q", "R", "P", "x")}
+    tuned, report = tune(kf, z, method="mle", q_structure="scale")
+    for name, value in before.items():
+        np.testing.assert_array_equal(getattr(kf, name), value)
+    est = report.estimate
+    assert isinstance(est, MLEEstimate) and est.options["initialization"] == "known"
+    scale, r = est.entries  # Q = scale * kf.Q, and the truth is 10 * kf.Q
+    assert abs(scale - 10) < 4 * est.standard_errors[0] and abs(r - 1) < 4 * est.standard_errors[1]
+    np.testing.assert_allclose(tuned.Q, scale * kf.Q, rtol=1e-12)
+
+
+def test_estimate_statespace_and_the_command_line_take_mle(tmp_path, capsys):
+    import json
+
+    import control
+
+    from filterpy_noisecov import estimate_statespace
+    from filterpy_noisecov.cli import main
+
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 3000, rng=16)
+    system = control.ss([[0.9]], [[1.0]], [[1.0]], [[0.0]], dt=1)
+    result = estimate_statespace(system, z, method="mle")
+    direct = estimate(model, z, method="mle")
+    np.testing.assert_allclose(result.estimate.entries, direct.entries, rtol=1e-7)
+    (tmp_path / "m.json").write_text(json.dumps({"F": [[0.9]], "H": [[1.0]]}))
+    np.save(tmp_path / "z.npy", z)
+    out = tmp_path / "est.json"
+    argv = ["estimate", "--method", "mle", str(tmp_path / "m.json"), str(tmp_path / "z.npy")]
+    assert main([*argv, "--json", str(out)]) == 0
+    saved = json.loads(out.read_text())
+    assert saved["method"] == "mle" and "log_likelihood" in saved
+    np.testing.assert_allclose(saved["entries"], direct.entries, rtol=1e-3)
+    assert "log-likelihood" in capsys.readouterr().out
+
+
+@settings(max_examples=15, deadline=None)
+@given(nst.problems(max_states=3, max_outputs=2, gains=("zero",)))
+def test_property_fast_pass_and_score_on_random_stable_systems(problem):
+    """On random stable systems: the constant-gain route equals the step-by-step recursion,
+    and the score equals central differences of the log-likelihood."""
+    model, structure = problem.model, problem.structure
+    z = simulate(model, problem.Q, problem.R, 1500, rng=0)
+    pq, pr, theta = _noise(model, problem.Q, problem.R, structure)
+    x0 = np.zeros(model.n_states)
+    fast = _pass(model, theta, pq, pr, z, x0)
+    slow = _pass(model, theta, pq, pr, z, x0, tolerance=0.0)
+    assert fast.log_likelihood[0] == pytest.approx(slow.log_likelihood[0], rel=1e-9)
+    np.testing.assert_allclose(
+        fast.score[0], slow.score[0], rtol=1e-6, atol=1e-6 * np.abs(slow.score).max()
+    )
+    h = 1e-5
+    numeric = [
+        (
+            _pass(model, theta + h * e, pq, pr, z, x0).log_likelihood[0]
+            - _pass(model, theta - h * e, pq, pr, z, x0).log_likelihood[0]
+        )
+        / (2 * h)
+        for e in np.eye(theta.size)
+    ]
+    np.testing.assert_allclose(fast.score[0], numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())

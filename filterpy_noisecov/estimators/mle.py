@@ -38,6 +38,7 @@ from .._likelihood import (
     LikelihoodPass,
     NoiseDerivatives,
     Start,
+    diffuse_start,
     known_start,
     likelihood_pass,
     stationary_start,
@@ -50,7 +51,7 @@ from .._threads import blas_limited
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import as_covariance, as_time_series, data_scale
 from .._warnings import warn
-from ..exceptions import ConvergenceWarning, DataError, ModelError
+from ..exceptions import ConvergenceWarning, DataError, ModelError, NoiseCovError
 from ._registry import Data, Estimator, Options, cli_option, documented, make_options, register
 from .cm import run_cm
 from .threeom import require_identifiable
@@ -65,7 +66,7 @@ __all__ = [
     "run_mle",
 ]
 
-Initialization = Literal["auto", "stationary", "known"]
+Initialization = Literal["auto", "stationary", "diffuse", "known"]
 
 #: Newton stops when the predicted gain of the log-likelihood per scalar measurement is below this.
 DEFAULT_TOLERANCE = 1e-12
@@ -93,12 +94,21 @@ class MLEOptions(Options):
     P0 : (n, n) array_like, optional
         Covariance of the first state ``x[0|-1]`` around ``x0`` (then
         ``initialization="known"``).
-    initialization : {"auto", "stationary", "known"}, default "auto"
+    initialization : {"auto", "stationary", "diffuse", "known"}, default "auto"
         ``"stationary"``: the first state is drawn from the stationary
         distribution of the model, ``P0 = F P0 F^T + G Q G^T``, which depends
         on ``Q`` itself (statsmodels' default for a stationary model; needs a
-        stable, time-invariant ``F``). ``"known"``: from ``x0``, ``P0``.
-        ``"auto"``: known when ``P0`` is given, stationary otherwise.
+        stable, time-invariant ``F``). ``"diffuse"``: the exact diffuse start
+        of Durbin & Koopman for the modes with ``|lambda| >= 1`` (a flat prior,
+        e.g. the level of a random walk) and the stationary start of the
+        others. ``"known"``: from ``x0``, ``P0``. ``"auto"``: known when ``P0``
+        is given, else stationary for a stable ``F`` and diffuse otherwise.
+    start : {"cm", "guess"}, default "cm"
+        ``"cm"``: Newton starts from the correlation method's estimate with
+        the steady-state gain of ``Q0``, ``R0`` (without them: of a first CM
+        pass), which is close to the maximum. ``"guess"``: from ``Q0``, ``R0``
+        themselves (also where CM is not available: missing measurements, a
+        time-varying model).
     max_iterations : int, default 50
         Most Newton iterations.
     tolerance : float, default 1e-12
@@ -113,8 +123,11 @@ class MLEOptions(Options):
 
     P0: ArrayLike | None = None
     initialization: Initialization = "auto"
+    start: Literal["cm", "guess"] = "cm"
     max_iterations: int = cli_option(50, _count_flag, "most Newton iterations (50)")
-    tolerance: float = DEFAULT_TOLERANCE
+    tolerance: float = cli_option(
+        DEFAULT_TOLERANCE, float, "Newton stops below this log-likelihood gain per value (1e-12)"
+    )
     riccati_tolerance: float = RICCATI_TOLERANCE
 
 
@@ -127,11 +140,12 @@ class _Problem:
         z: FloatArray,
         u: FloatArray,
         x0: FloatArray,
-        P0: FloatArray | None,
+        start: tuple[str, FloatArray | None],
         structure: ResolvedStructure,
         riccati_tolerance: float,
     ) -> None:
-        self.model, self.z, self.u, self.x0, self.P0 = model, z, u, x0, P0
+        self.model, self.z, self.u, self.x0 = model, z, u, x0
+        self.initialization, self.P0 = start
         self.structure = structure
         self.param_Q = _log_parametrisation(structure.Q, "Q")
         self.param_R = _log_parametrisation(structure.R, "R")
@@ -213,10 +227,7 @@ class _Problem:
         """One filter pass over the runs ``rows``; ``-inf`` where the model breaks down."""
         self.n_evaluations += 1
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            if self.P0 is None:
-                start = stationary_start(self.model, self.x0[rows], noise)
-            else:
-                start = known_start(self.x0[rows], self.P0, len(rows), self.k)
+            start = first_state(self.initialization, self.model, self.x0[rows], self.P0, noise)
             out = likelihood_pass(
                 self.model,
                 self.z[rows],
@@ -258,6 +269,21 @@ class _Search:
     converged: BoolArray  # (runs,)
     iterations: np.ndarray[Any, np.dtype[np.int64]]
     fallback: BoolArray  # (runs,): finished by the quasi-Newton fallback
+    fisher: FloatArray  # (runs, k, k): steady-state expected information (NaN: unknown)
+
+    def accept(
+        self,
+        rows: np.ndarray[Any, np.dtype[np.intp]],
+        out: LikelihoodPass,
+        theta: FloatArray,
+        keep: BoolArray,
+    ) -> None:
+        """Move the runs ``rows[keep]`` to ``theta[keep]`` with what ``out`` says there."""
+        take = rows[keep]
+        self.theta[take] = theta[keep]
+        self.loglik[take] = out.log_likelihood[keep]
+        self.score[take] = np.where(self.at_zero[take], 0.0, out.score[keep])
+        self.fisher[take] = np.nan if out.information is None else out.information[keep]
 
 
 def _difference_steps(theta: FloatArray, problem: _Problem, scale: FloatArray) -> FloatArray:
@@ -301,6 +327,29 @@ def _newton_direction(hess: FloatArray, score: FloatArray, free: BoolArray) -> F
     return np.where(free, step, 0.0)
 
 
+#: Fisher scoring (no Hessian differences) while it promises a gain above this log-likelihood.
+FISHER_GAIN = 1.0
+
+
+def _fisher_steps(
+    fisher: FloatArray, score: FloatArray, free: BoolArray
+) -> tuple[FloatArray, BoolArray]:
+    """Fisher-scoring steps ``I^-1 g`` and the runs far enough from the maximum to take them
+    (a known, positive definite information and a predicted gain above :data:`FISHER_GAIN`);
+    near the maximum Newton's quadratic convergence needs the observed Hessian."""
+    k = score.shape[1]
+    known = np.all(np.isfinite(fisher), axis=(1, 2))
+    pair = free[:, :, None] & free[:, None, :]
+    info = np.where(pair & known[:, None, None], fisher, np.eye(k))
+    w, v = np.linalg.eigh(info)
+    ok = known & (w[:, 0] > 1e-12 * np.abs(w[:, -1]))
+    g = np.where(free, score, 0.0)
+    step = np.einsum("rij,rj->ri", v, np.einsum("rji,rj->ri", v, g) / np.where(ok[:, None], w, 1.0))
+    step = np.where(ok[:, None] & free, step, 0.0)
+    far = ok & (0.5 * np.einsum("rk,rk->r", step, score) > FISHER_GAIN)
+    return step, far
+
+
 def _newton(
     problem: _Problem,
     search: _Search,
@@ -317,10 +366,16 @@ def _newton(
             return
         theta, score = search.theta[active], search.score[active]
         free = ~search.at_zero[active]
-        hess = _hessian(problem, theta, score, active, free, scale[active])
-        step = _newton_direction(hess, score, free)
+        step, far = _fisher_steps(search.fisher[active], score, free)
+        near = np.flatnonzero(~far)
+        if near.size:
+            hess = _hessian(
+                problem, theta[near], score[near], active[near], free[near], scale[active[near]]
+            )
+            step[near] = _newton_direction(hess, score[near], free[near])
         gain = 0.5 * np.einsum("rk,rk->r", step, score)
-        done = gain <= tolerance * n_scalars[active]
+        done = ~far & (gain <= tolerance * n_scalars[active])
+        _polish(problem, search, active[done], step[done])
         search.converged[active[done]] = True
         search.iterations[active] += 1
         moving = ~done
@@ -331,6 +386,21 @@ def _newton(
         step *= np.minimum(1.0, 2.0 / np.maximum(longest, 1e-300))[:, None]  # at most e^2
         _to_zero(problem, search, act, step, variance_scale[act])
         _line_search(problem, search, act, step)
+
+
+def _polish(
+    problem: _Problem,
+    search: _Search,
+    rows: np.ndarray[Any, np.dtype[np.intp]],
+    step: FloatArray,
+) -> None:
+    """Take the last (tiny) Newton step of converged runs where it does not lower the
+    likelihood: Newton's quadratic convergence puts them at the maximum to round-off."""
+    if rows.size == 0:
+        return
+    trial = np.where(search.at_zero[rows], -np.inf, search.theta[rows] + step)
+    out = problem.evaluate(trial, rows)
+    search.accept(rows, out, trial, out.log_likelihood >= search.loglik[rows])
 
 
 def _to_zero(
@@ -363,6 +433,7 @@ def _to_zero(
             score = out.score[falls]
             score[:, j] = 0.0
             search.score[hit] = score
+            search.fisher[hit] = np.nan  # that pass was in the variance, not its logarithm
             step[runs[falls]] = 0.0
 
 
@@ -384,10 +455,7 @@ def _line_search(
             out.log_likelihood
             >= search.loglik[rows[pending]] + 1e-4 * length[pending] * gain[pending]
         )
-        take = rows[pending[ok]]
-        search.theta[take] = trial[ok]
-        search.loglik[take] = out.log_likelihood[ok]
-        search.score[take] = np.where(search.at_zero[take], 0.0, out.score[ok])
+        search.accept(rows[pending], out, trial, ok)
         pending = pending[~ok]
         if pending.size == 0:
             return
@@ -486,7 +554,7 @@ def _release_zeros(
     if np.any(again):
         idx = np.flatnonzero(again)
         fresh = problem.evaluate(search.theta[idx], idx)
-        search.loglik[idx], search.score[idx] = fresh.log_likelihood, fresh.score
+        search.accept(idx, fresh, search.theta[idx], np.ones(idx.size, dtype=bool))
         search.converged[idx] = False
         search.fallback[idx] = False
     return again
@@ -509,40 +577,69 @@ def _variance_scales(model: LinearModel, z: FloatArray, k_q: int, k: int) -> Flo
 def _starting_point(
     model: LinearModel, data: Data, o: MLEOptions, batch: Batch, missing: bool
 ) -> tuple[FloatArray, FloatArray, str]:
-    """``Q``, ``R`` per run to start from: the guesses, or the correlation method's estimate."""
+    """``Q``, ``R`` per run to start from, and where they came from.
+
+    ``start="cm"``: the correlation method with the steady-state gain of ``Q0``,
+    ``R0`` (or, without them, of a first CM pass with K = 0 or, for an unstable
+    ``F``, with the gain of identity guesses; for a batch the gain of the mean
+    first-pass estimate): CM with a good gain is close to efficient, so Newton
+    starts near the maximum. ``start="guess"``, or where CM is not available
+    (missing data, a time-varying model): ``Q0``, ``R0`` themselves.
+    """
     runs = batch.n_runs
     if (o.Q0 is None) != (o.R0 is None):
         raise ModelError("give both Q0 and R0 (a starting point), or neither (start from CM).")
-    if o.Q0 is not None and o.R0 is not None:
-        Q0 = as_covariance(o.Q0, "Q0", model.n_noise)
-        R0 = as_covariance(o.R0, "R0", model.n_outputs)
+    if o.start not in ("cm", "guess"):
+        raise ModelError(f"start must be 'cm' or 'guess', got {o.start!r}.")
+    guessed = o.Q0 is not None and o.R0 is not None
+    if guessed and (o.start == "guess" or model.is_time_varying or missing):
+        Q0 = as_covariance(cast(ArrayLike, o.Q0), "Q0", model.n_noise)
+        R0 = as_covariance(cast(ArrayLike, o.R0), "R0", model.n_outputs)
         return (
             np.broadcast_to(Q0, (runs, *Q0.shape)),
             np.broadcast_to(R0, (runs, *R0.shape)),
             "Q0, R0",
         )
-    if model.is_time_varying or missing or spectral_radius(model.F) >= 1.0:
+    if model.is_time_varying or missing or o.start == "guess":
         why = (
-            "the model is time-varying"
+            "start='guess' was asked for"
+            if o.start == "guess"
+            else "the model is time-varying"
             if model.is_time_varying
             else "measurements are missing"
-            if missing
-            else "F is not stable (the K = 0 predictor diverges)"
         )
         raise ModelError(
-            f"method='mle' starts from the correlation method's estimate, which is not available "
-            f"here ({why}); give a starting point Q0=..., R0=... (e.g. the filter's current Q, R)."
+            f"method='mle' needs a starting point Q0=..., R0=... here ({why}; the correlation "
+            "method's estimate is not available), e.g. the filter's current Q, R."
         )
-    cm_options = make_options(
-        "cm",
-        {"filter_gain": np.zeros((model.n_states, model.n_outputs)), "structure": o.structure},
+    if guessed:
+        Q, R = _cm_pass(model, data, o, {"Q0": o.Q0, "R0": o.R0}, runs)
+        return Q, R, "correlation method with the steady-state gain of Q0, R0"
+    stable = spectral_radius(model.F) < 1.0
+    first: dict[str, Any] = (
+        {"filter_gain": np.zeros((model.n_states, model.n_outputs))}
+        if stable
+        else {"Q0": np.eye(model.n_noise), "R0": np.eye(model.n_outputs)}
     )
+    Q, R = _cm_pass(model, data, o, first, runs)
+    try:
+        Q, R = _cm_pass(model, data, o, {"Q0": Q.mean(axis=0), "R0": R.mean(axis=0)}, runs)
+    except NoiseCovError:
+        pass  # no usable gain from the first pass: start from it as it is
+    return Q, R, "correlation method, two passes (the second with the gain of the first)"
+
+
+def _cm_pass(
+    model: LinearModel, data: Data, o: MLEOptions, gain: dict[str, Any], runs: int
+) -> tuple[FloatArray, FloatArray]:
+    """One (batched) pass of the correlation method with the given gain or guesses."""
+    cm_options = make_options("cm", {**gain, "structure": o.structure})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the MLE reports on its own answer, not its start
         start = run_cm(model, data, cast(Any, cm_options))
     Q = np.asarray(start.Q).reshape(runs, model.n_noise, model.n_noise)
     R = np.asarray(start.R).reshape(runs, model.n_outputs, model.n_outputs)
-    return Q, R, "correlation method (K = 0 predictor)"
+    return Q, R
 
 
 def _initial_theta(
@@ -608,7 +705,7 @@ def run_mle(model: LinearModel, data: Data, options: MLEOptions) -> MLEEstimate:
     for name, value in (("max_iterations", o.max_iterations), ("tolerance", o.tolerance)):
         if not (isinstance(value, (int, float)) and value > 0):
             raise ModelError(f"{name} must be a positive number, got {value!r}.")
-    problem = _Problem(model, zb, ub, x0, P0, structure, float(o.riccati_tolerance))
+    problem = _Problem(model, zb, ub, x0, (initialization, P0), structure, o.riccati_tolerance)
     Q0, R0, started_from = _starting_point(model, data, o, batch, bool(np.isnan(zb).any()))
     if not model.is_time_varying:
         require_identifiable(model, problem.param_Q, problem.param_R, Q0[0], R0[0])
@@ -671,11 +768,15 @@ def _maximise(
         np.zeros(runs, dtype=bool),
         np.zeros(runs, dtype=np.int64),
         ~np.isfinite(first.log_likelihood),
+        np.full((runs, problem.k, problem.k), np.nan)
+        if first.information is None
+        else first.information.copy(),
     )
     step_scale = np.where(problem.is_log, 1.0, np.sqrt(scale))
     fell_back = np.zeros(runs, dtype=bool)
     for _ in range(3):
         _newton(problem, search, step_scale, scale, int(o.max_iterations), o.tolerance, n_scalars)
+        search.fallback |= ~search.converged  # stalled, or out of iterations
         fell_back |= search.fallback
         _quasi_newton(problem, search, int(o.max_iterations))
         if not np.any(_release_zeros(problem, search, scale, n_scalars)):
@@ -686,33 +787,50 @@ def _maximise(
 def _initialization(model: LinearModel, o: MLEOptions) -> tuple[str, FloatArray | None]:
     """Which start of the state the likelihood uses, and ``P0`` when it is known."""
     kind = o.initialization
-    if kind not in ("auto", "stationary", "known"):
-        raise ModelError(f"initialization must be 'auto', 'stationary' or 'known', got {kind!r}.")
-    if kind == "auto":
-        kind = "known" if o.P0 is not None else "stationary"
-    if kind == "known":
+    if kind not in ("auto", "stationary", "diffuse", "known"):
+        raise ModelError(
+            f"initialization must be 'auto', 'stationary', 'diffuse' or 'known', got {kind!r}."
+        )
+    if kind == "known" or (kind == "auto" and o.P0 is not None):
         if o.P0 is None:
             raise ModelError("initialization='known' needs P0 (the covariance of x0).")
-        return kind, as_covariance(o.P0, "P0", model.n_states)
+        return "known", as_covariance(o.P0, "P0", model.n_states)
     if o.P0 is not None:
         raise ModelError(
-            "P0 was given with initialization='stationary', which computes P0 from Q; drop "
-            "one of them."
+            f"P0 was given with initialization={kind!r}, which computes the start from Q; "
+            "drop one of them."
         )
     if model.is_time_varying:
         raise ModelError(
-            "the stationary start needs a time-invariant model; give P0 (and x0) for a "
-            "time-varying one."
+            f"the {'stationary' if kind == 'auto' else kind} start needs a time-invariant model; "
+            "give P0 (and x0) for a time-varying one."
         )
     radius = spectral_radius(model.F)
-    if radius >= 1.0:
+    if kind == "auto":
+        kind = "stationary" if radius < 1.0 else "diffuse"
+    if kind == "stationary" and radius >= 1.0:
         raise ModelError(
             f"the stationary start needs a stable F, but its spectral radius is {radius:.6g} (a "
-            "random walk or an unstable mode has no stationary distribution); give the "
-            "covariance of the first state, P0=... (and x0=...), e.g. a large P0 for an "
-            "unknown start."
+            "random walk or an unstable mode has no stationary distribution); use "
+            "initialization='diffuse' (a flat prior on those modes) or give the covariance of "
+            "the first state, P0=... (and x0=...)."
         )
     return kind, None
+
+
+def first_state(
+    kind: str,
+    model: LinearModel,
+    x0: FloatArray,
+    P0: FloatArray | None,
+    noise: NoiseDerivatives,
+) -> Start:
+    """The distribution of the first state for a start ``kind`` (see :class:`MLEOptions`)."""
+    if kind == "known" and P0 is not None:
+        return known_start(x0, P0, x0.shape[0], noise.n_parameters)
+    if kind == "diffuse":
+        return diffuse_start(model, x0, noise)
+    return stationary_start(model, x0, noise)
 
 
 def _result(
@@ -778,6 +896,7 @@ def _result(
         converged=pick(search.converged),
         iterations=pick(search.iterations),
         at_zero=pick(search.at_zero),
+        variances=problem.is_log.copy(),
         information=pick(uncertainty.information),
         n_observed=pick(n_scalars.astype(np.int64)),
         n_evaluations=problem.n_evaluations,
@@ -810,8 +929,8 @@ def _notes(
         )
     if np.any(fell_back):
         notes.append(
-            f"Newton's line search stalled in {int(fell_back.sum())} run(s); they were finished "
-            "by BFGS on the exact score."
+            f"Newton's method stalled or ran out of iterations in {int(fell_back.sum())} run(s); "
+            "they were finished by BFGS on the exact score."
         )
     return tuple(notes)
 
@@ -830,7 +949,8 @@ def log_likelihood(
 
     The prediction-error decomposition of the Kalman filter from ``x0`` (zeros)
     and ``P0``; without ``P0`` the first state is drawn from the stationary
-    distribution (stable, time-invariant ``F``). NaN entries are missing.
+    distribution for a stable ``F``, and the unstable modes are diffuse otherwise
+    (see :class:`MLEOptions`). NaN entries are missing.
 
     Parameters
     ----------
@@ -869,16 +989,14 @@ def log_likelihood(
     ub = np.broadcast_to(u if u.ndim == 3 else u[None], (*zb.shape[:-1], model.n_inputs))
     runs = zb.shape[0]
     x = np.broadcast_to(as_initial_state(model, x0, zb.shape[:1]), (runs, model.n_states))
-    _, P0_arr = _initialization(model, MLEOptions(P0=P0))
+    kind, P0_arr = _initialization(model, MLEOptions(P0=P0))
     noise = NoiseDerivatives(
         np.broadcast_to(Q_arr, (runs, *Q_arr.shape)),
         np.broadcast_to(R_arr, (runs, *R_arr.shape)),
         np.zeros((runs, 0, *Q_arr.shape)),
         np.zeros((runs, 0, *R_arr.shape)),
     )
-    start: Start = (
-        stationary_start(model, x, noise) if P0_arr is None else known_start(x, P0_arr, runs, 0)
-    )
+    start = first_state(kind, model, x, P0_arr, noise)
     out = likelihood_pass(model, zb, np.asarray(ub), start, noise, with_score=False)
     value = batch.pick(out.log_likelihood)
     return float(value) if batch.single else value
