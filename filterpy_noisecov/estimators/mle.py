@@ -329,14 +329,17 @@ def _newton_direction(hess: FloatArray, score: FloatArray, free: BoolArray) -> F
 
 #: Fisher scoring (no Hessian differences) while it promises a gain above this log-likelihood.
 FISHER_GAIN = 1.0
+#: From this many measured values on, the expected information is within ~1 % of the observed
+#: one (their gap shrinks like 1/sqrt(N)): Fisher scoring converges fast enough to the end.
+FISHER_ALL_THE_WAY = 10_000
 
 
 def _fisher_steps(
-    fisher: FloatArray, score: FloatArray, free: BoolArray
+    fisher: FloatArray, score: FloatArray, free: BoolArray, n_samples: FloatArray
 ) -> tuple[FloatArray, BoolArray]:
-    """Fisher-scoring steps ``I^-1 g`` and the runs far enough from the maximum to take them
-    (a known, positive definite information and a predicted gain above :data:`FISHER_GAIN`);
-    near the maximum Newton's quadratic convergence needs the observed Hessian."""
+    """Fisher-scoring steps ``I^-1 g`` and the runs that take them: a known, positive definite
+    information and a predicted gain above :data:`FISHER_GAIN` (near the maximum of a short
+    log Newton's quadratic convergence needs the observed Hessian), or a long log."""
     k = score.shape[1]
     known = np.all(np.isfinite(fisher), axis=(1, 2))
     pair = free[:, :, None] & free[:, None, :]
@@ -346,7 +349,9 @@ def _fisher_steps(
     g = np.where(free, score, 0.0)
     step = np.einsum("rij,rj->ri", v, np.einsum("rji,rj->ri", v, g) / np.where(ok[:, None], w, 1.0))
     step = np.where(ok[:, None] & free, step, 0.0)
-    far = ok & (0.5 * np.einsum("rk,rk->r", step, score) > FISHER_GAIN)
+    far = ok & (
+        (0.5 * np.einsum("rk,rk->r", step, score) > FISHER_GAIN) | (n_samples >= FISHER_ALL_THE_WAY)
+    )
     return step, far
 
 
@@ -366,7 +371,7 @@ def _newton(
             return
         theta, score = search.theta[active], search.score[active]
         free = ~search.at_zero[active]
-        step, far = _fisher_steps(search.fisher[active], score, free)
+        step, far = _fisher_steps(search.fisher[active], score, free, n_scalars[active])
         near = np.flatnonzero(~far)
         if near.size:
             hess = _hessian(
@@ -374,7 +379,7 @@ def _newton(
             )
             step[near] = _newton_direction(hess, score[near], free[near])
         gain = 0.5 * np.einsum("rk,rk->r", step, score)
-        done = ~far & (gain <= tolerance * n_scalars[active])
+        done = gain <= tolerance * n_scalars[active]
         _polish(problem, search, active[done], step[done])
         search.converged[active[done]] = True
         search.iterations[active] += 1
@@ -524,6 +529,41 @@ def _observed_information(
     for r in range(runs):
         covariance[r], flat[r] = _inverse_information(info[r], at_zero[r])
     return _Uncertainty(info, covariance, flat)
+
+
+def _expected_information(
+    problem: _Problem, search: _Search, n_scalars: FloatArray
+) -> _Uncertainty | None:
+    """The expected information of long logs in the entries, from the steady-state Fisher
+    information the last pass computed in ``theta`` (no extra pass); None where it does not
+    apply: a short log (there the observed information is the honest one), an entry at
+    zero, or a filter that never became steady."""
+    fisher = search.fisher
+    usable = (
+        np.all(n_scalars >= FISHER_ALL_THE_WAY)
+        and not np.any(search.at_zero)
+        and np.all(np.isfinite(fisher))
+    )
+    if not usable:
+        return None
+    runs, k = search.theta.shape
+    jac = np.zeros((runs, k, k))  # d entries_i / d theta_j
+    for param, part in (
+        (problem.param_Q, slice(0, problem.kq)),
+        (problem.param_R, slice(problem.kq, k)),
+    ):
+        if param.n_parameters:
+            dM = param.evaluate(search.theta[:, part])[1]
+            jac[:, part, part] = np.swapaxes(param.structure.parameters(dM), 1, 2)
+    covariance = np.full((runs, k, k), np.nan)
+    information = np.full((runs, k, k), np.nan)
+    flat = np.zeros(runs, dtype=bool)
+    for r in range(runs):
+        inverse, flat[r] = _inverse_information(fisher[r], search.at_zero[r])
+        if not flat[r]:
+            covariance[r] = jac[r] @ inverse @ jac[r].T
+            information[r] = np.linalg.inv(covariance[r])
+    return _Uncertainty(information, covariance, flat)
 
 
 def _inverse_information(info: FloatArray, at_zero: BoolArray) -> tuple[FloatArray, bool]:
@@ -868,11 +908,11 @@ def _result(
     with np.errstate(all="ignore"):
         sizes = 1.0 / relative_standard_errors(structure, entries, np.ones_like(entries))
     sizes = np.where(np.isfinite(sizes) & (sizes > 0), sizes, BOUNDARY_SHARE * scale)
-    uncertainty = _observed_information(problem, entries, search.at_zero, sizes)
-    final = problem.run(
-        problem.linear_noise(entries), np.arange(entries.shape[0]), with_score=False
-    )
-    loglik = final.log_likelihood
+    uncertainty = _expected_information(problem, search, n_scalars)
+    recorded["information"] = "expected" if uncertainty is not None else "observed"
+    if uncertainty is None:
+        uncertainty = _observed_information(problem, entries, search.at_zero, sizes)
+    loglik = search.loglik
     k = problem.k
     samples = (~np.all(np.isnan(problem.z), axis=2)).sum(axis=1)
     notes = _notes(problem, search, uncertainty, fell_back, batch)
