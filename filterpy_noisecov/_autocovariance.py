@@ -239,8 +239,11 @@ class AutocovarianceMap:
         out = np.empty((k1 + k2, self.n_lags * p * p))
         bounds = np.empty(k1 + k2)
         U = self.schur.real.U
-        groups = ((U.T @ model.G, process, 0), (U.T @ self.predictor_gain, measurement, k1))
-        for factor, thetas, offset in groups:
+        groups = (
+            (U.T @ model.G, process, 0, False),
+            (U.T @ self.predictor_gain, measurement, k1, True),
+        )
+        for factor, thetas, offset, direct in groups:
             step = rhs_block_size(n, thetas.shape[0])
             for first in range(0, thetas.shape[0], step):
                 block = np.asarray(thetas[first : first + step], dtype=np.float64)
@@ -248,7 +251,7 @@ class AutocovarianceMap:
                 Y = self.schur.real.solve_schur(_schur_sources(factor, block))
                 out[rows] = self._lags(Y)
                 bounds[rows] = np.sqrt(np.einsum("cir,cir->r", Y, Y)) * self._reach
-                if offset:
+                if direct:  # R also enters directly (not only through the state)
                     self._add_direct(out[rows], block)
                     bounds[rows] += np.linalg.norm(block, axis=(1, 2)) * self._direct_reach
         return out, bounds

@@ -450,3 +450,17 @@ def test_continuous_time_is_refused():
 def test_autocovariance_shape_errors(seed_model):
     with pytest.raises(DimensionError, match=r"autocovariance has shape \(2, 2\) but should be"):
         estimate_cm_from_autocovariance(seed_model, np.ones((2, 2)), filter_gain=[[0.2]])
+
+
+@pytest.mark.parametrize("gain", [None, [[0.3]], [[0.0]]], ids=["Q0,R0", "given", "K=0"])
+def test_a_fully_known_Q_leaves_R_identifiable_and_unbiased(gain):
+    """With every entry of Q known only R's columns are in the design: its direct terms (R at
+    lag 0) must be there too (they were dropped when no Q column came first)."""
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 3000, n_runs=200, rng=21)
+    start = {"Q0": 0.5, "R0": 1.0} if gain is None else {"filter_gain": gain}
+    est = estimate(model, z, structure=NoiseStructure(Q=[[0.5]]), **start)
+    R = est.entries[:, 0]
+    assert abs(R.mean() - 1.0) < 4 * R.std(ddof=1) / np.sqrt(200)
+    reported = np.sqrt(np.mean(est.standard_errors[:, 0] ** 2))
+    assert abs(reported / R.std(ddof=1) - 1) < 0.25

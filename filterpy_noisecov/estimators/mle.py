@@ -4,20 +4,24 @@ The log-likelihood and its exact score come from one pass of the Kalman filter
 with forward sensitivities (:mod:`filterpy_noisecov._likelihood`; constant gain
 once the Riccati recursion has settled). It is maximised over the free
 parameters of ``Q`` and ``R`` in log coordinates (log-variances, log-Cholesky
-factors of full matrices; positive by construction) by Newton's method, with
-the Hessian from differences of the exact score, a line search, and all runs
-of a batch stepped together. A variance whose maximum is at zero is reached
-exactly: once the iterate heads there and the one-sided derivative at zero
-says the likelihood falls, the variance is fixed at zero (``on_boundary``).
+factors of full matrices; positive by construction) from the correlation
+method's estimate: Fisher scoring with the steady-state expected information
+that the same pass returns while far from the maximum (and to the end for long
+logs), Newton's method with the Hessian from differences of the exact score
+near the maximum of a short log, a line search, and all runs of a batch
+stepped together. A variance whose maximum is at zero is reached exactly: once
+the iterate heads there and the one-sided derivative at zero says the
+likelihood falls, the variance is fixed at zero (``on_boundary``).
 
 Uncertainty comes from the observed information (the negative Hessian of the
-log-likelihood in the free entries of ``Q`` and ``R``); at a boundary the
-interval of that entry is one-sided.
+log-likelihood in the free entries of ``Q`` and ``R``; the expected one for
+long logs); at a boundary the interval of that entry is one-sided.
 
 References
 ----------
 J. Durbin, S. J. Koopman, *Time Series Analysis by State Space Methods*, 2nd
-ed., Oxford (2012), ch. 7 (maximum likelihood, the score, the stationary start).
+ed., Oxford (2012), ch. 5 and 7 (the diffuse start, maximum likelihood, the score).
+P. de Jong, "The diffuse Kalman filter", Annals of Statistics 19 (1991).
 """
 
 from __future__ import annotations
