@@ -143,7 +143,12 @@ def stationary_start(model: LinearModel, x0: FloatArray, noise: NoiseDerivatives
     return Start(np.broadcast_to(x0, (runs, n)).copy(), solved[:, 0], solved[:, 1:])
 
 
-def diffuse_start(model: LinearModel, x0: FloatArray, noise: NoiseDerivatives) -> Start:
+def diffuse_start(
+    model: LinearModel,
+    x0: FloatArray,
+    noise: NoiseDerivatives,
+    first_error: FloatArray | None = None,
+) -> Start:
     """Exact diffuse start of the modes with ``|lambda| >= 1``, stationary start of the rest.
 
     With the real Schur form ``F = U T U^T`` ordered so that the ``d`` unstable
@@ -152,7 +157,10 @@ def diffuse_start(model: LinearModel, x0: FloatArray, noise: NoiseDerivatives) -
     ``T22``: ``P0 = U2 S U2^T`` with ``S = T22 S T22^T + U2^T G Q G^T U2``. The
     likelihood is the limit ``log p + (d / 2) log kappa`` of the prior
     ``kappa U1 U1^T`` (Durbin & Koopman's diffuse log-likelihood), computed with
-    the augmented filter of de Jong.
+    the augmented filter of de Jong. It does not depend on ``x0`` along ``U1``, so
+    with ``first_error`` (``z[0] - H x0 - D u[0]`` per run, NaN where a run's first
+    sample is incomplete) ``x0`` moves along ``U1`` to fit it: data at a large level
+    (map coordinates) then do not lose digits in ``b^T M^-1 b``.
     """
     runs, k = noise.dQ.shape[:2]
     n = model.n_states
@@ -168,7 +176,12 @@ def diffuse_start(model: LinearModel, x0: FloatArray, noise: NoiseDerivatives) -
     else:
         solved = np.zeros((runs, 1 + k, 0, 0))
     P = U2 @ solved @ U2.T
-    return Start(np.broadcast_to(x0, (runs, n)).copy(), P[:, 0], P[:, 1:], U1 if d else None)
+    start = np.broadcast_to(x0, (runs, n)).copy()
+    if d and first_error is not None:
+        usable = np.all(np.isfinite(first_error), axis=1)
+        shift = np.where(usable[:, None], first_error, 0.0) @ np.linalg.pinv(model.H @ U1).T
+        start += shift @ U1.T
+    return Start(start, P[:, 0], P[:, 1:], U1 if d else None)
 
 
 #: Eigenvalues this close to the unit circle (in squared modulus) count as unit roots.

@@ -70,8 +70,8 @@ class LinearModel:
     Any matrix may carry a leading time axis, ``F`` of shape ``(N, n, n)``
     and so on (the same ``N`` for all), making the model time-varying:
     ``x[k+1] = F_k x[k] + B_k u[k] + G_k w[k]``, ``z[k] = H_k x[k] + D_k u[k] + v[k]``.
-    Only the 3-OM estimator and :func:`simulate` accept such models; see
-    also :meth:`from_callables`.
+    Maximum likelihood, the 3-OM estimator and :func:`simulate` accept such
+    models (the correlation method does not); see also :meth:`from_callables`.
 
     Examples
     --------

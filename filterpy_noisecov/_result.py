@@ -484,8 +484,9 @@ class ThreeOMEstimate(NoiseCovEstimate):
 class MLEEstimate(NoiseCovEstimate):
     """Result of maximum likelihood (:func:`estimate_mle`).
 
-    ``parameter_covariance`` is the inverse observed information in the free
-    entries of ``Q`` and ``R`` (NaN where the likelihood is flat).
+    ``parameter_covariance`` is the inverse information in the free entries of
+    ``Q`` and ``R``: observed, or expected for long gap-free logs
+    (``options["information"]`` says which; NaN where the likelihood is flat).
 
     Attributes
     ----------
@@ -504,7 +505,8 @@ class MLEEstimate(NoiseCovEstimate):
         Entries that are variances (diagonal entries, coefficients of PSD basis
         matrices): positive, with log-scale intervals.
     information : (k, k) or (n_runs, k, k) ndarray
-        Observed information (negative Hessian of the log-likelihood) in the entries.
+        The information in the entries: observed (negative Hessian of the
+        log-likelihood) or, for long gap-free logs, expected.
     n_observed : int or (n_runs,) ndarray
         Scalar measurements in the likelihood (missing ones excluded).
     n_evaluations : int
@@ -539,11 +541,12 @@ class MLEEstimate(NoiseCovEstimate):
     ) -> tuple[FloatArray, FloatArray]:
         """Wald intervals of ``entries`` at ``level`` from the observed information.
 
-        ``scale="log"`` (default): a variance (see :attr:`variances`) gets the
-        interval ``v exp(+-z se / v)`` of its logarithm, which stays positive and
-        covers better in short logs, where a variance's sampling distribution is
-        skewed; other entries ``+-z se``. ``scale="linear"``: ``+-z se`` for all.
-        An entry at zero gets the one-sided ``[0, z_level se]`` either way.
+        ``scale="log"`` (default): a variance (see :attr:`variances`) whose
+        standard error is below its value gets the interval ``v exp(+-z se / v)``
+        of its logarithm, which covers better in short logs, where a variance's
+        sampling distribution is skewed; other entries ``+-z se``, a variance's
+        lower limit at least 0. ``scale="linear"``: ``+-z se`` for all (variances
+        clipped at 0). An entry at zero gets the one-sided ``[0, z_level se]``.
 
         Returns
         -------
@@ -556,8 +559,12 @@ class MLEEstimate(NoiseCovEstimate):
         se = self.standard_errors
         z = float(ndtri(0.5 + 0.5 * level))
         lower, upper = self.entries - z * se, self.entries + z * se
+        if self.variances.any():  # a variance's interval cannot reach below zero
+            lower = np.where(self.variances, np.maximum(lower, 0.0), lower)
         if scale == "log":
-            logs = self.variances & (self.entries > 0)
+            # the log scale where the variance is well away from zero (se < v); nearer
+            # zero its Wald interval in the log is meaningless (v exp(z se / v) explodes)
+            logs = self.variances & (self.entries > 0) & (se < self.entries)
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 spread = np.exp(z * se / np.where(logs, self.entries, 1.0))
             lower = np.where(logs, self.entries / spread, lower)

@@ -24,6 +24,7 @@ __all__ = [
     "NoiseCovError",
     "NoiseCovWarning",
     "ShortLogWarning",
+    "StartWarning",
     "TuningWarning",
     "UnstableFilterError",
 ]
@@ -105,6 +106,11 @@ class BoundaryWarning(NoiseCovWarning):
 
 class ShortLogWarning(NoiseCovWarning):
     """A parameter's standard error is larger than half its size: the log is too short."""
+
+
+class StartWarning(NoiseCovWarning):
+    """The first measurement lies far outside the prior of the first state (``x0``, ``P0``):
+    the likelihood then explains the jump with noise, and the estimate is biased by the start."""
 
 
 class TuningWarning(NoiseCovWarning):

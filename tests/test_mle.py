@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 
 from filterpy_noisecov import (
+    CovarianceError,
     DataError,
     LinearModel,
     MLEEstimate,
@@ -444,3 +445,99 @@ def test_property_fast_pass_and_score_on_random_stable_systems(problem):
         for e in np.eye(theta.size)
     ]
     np.testing.assert_allclose(fast.score[0], numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_a_start_far_from_the_first_measurement_warns():
+    """An offset the model cannot produce (a mean it has not got, or x0 far from the data):
+    the likelihood absorbs the jump into Q, so the estimate must say so."""
+    from filterpy_noisecov import StartWarning
+
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 2000, rng=1)
+    with pytest.warns(StartWarning, match="standard deviations from the start"):
+        estimate(model, z + 1e4, method="mle")
+    with pytest.warns(StartWarning):
+        estimate(model, z + 1e3, method="mle", P0=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # near the start: nothing to say
+        estimate(model, z + 1e3, method="mle", x0=[1e3], P0=1.0)
+        estimate(LinearModel([[1.0]], [[1.0]]), np.cumsum(z) + 1e6, method="mle")  # diffuse
+
+
+def test_standard_errors_count_only_the_measured_samples():
+    """Half a long log missing: the same estimate and standard errors as the observed half
+    alone (the expected information, which counts every sample, is not used then)."""
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 24000, rng=3)
+    half = estimate(model, z[12000:], method="mle")
+    gappy = z.copy()
+    gappy[:12000] = np.nan
+    est = estimate(model, gappy, method="mle", Q0=0.5, R0=1.0)
+    assert est.options["information"] == "observed"
+    # the same maximum, to the search's tolerance (a gain below 1e-12 per value: ~1e-6)
+    np.testing.assert_allclose(est.entries, half.entries, rtol=1e-5)
+    np.testing.assert_allclose(est.standard_errors, half.standard_errors, rtol=0.02)
+
+
+@pytest.mark.parametrize("unit", [2.0**-200, 2.0**200])
+def test_data_far_from_unity_give_the_same_answer_in_their_units(unit):
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 3000, rng=17)
+    plain = estimate(model, z, method="mle")
+    scaled = estimate(model, z * unit, method="mle")
+    np.testing.assert_allclose(scaled.entries, plain.entries * unit**2, rtol=1e-9)
+    np.testing.assert_allclose(scaled.standard_errors, plain.standard_errors * unit**2, rtol=1e-6)
+    n = 3000
+    assert scaled.log_likelihood == pytest.approx(
+        plain.log_likelihood - n * np.log(unit), rel=1e-12
+    )
+
+
+def test_a_diffuse_level_does_not_lose_digits_at_a_large_offset():
+    walk = LinearModel([[1.0]], [[1.0]])
+    z = simulate(walk, 0.1, 1.0, 300, rng=2)
+    base = log_likelihood(walk, 0.1, 1.0, z)
+    for offset in (1e5, 1e7):
+        assert log_likelihood(walk, 0.1, 1.0, z + offset) == pytest.approx(base, abs=1e-6)
+    np.testing.assert_allclose(
+        estimate(walk, z + 1e7, method="mle").entries,
+        estimate(walk, z, method="mle").entries,
+        rtol=1e-5,
+    )
+
+
+def test_a_fully_known_Q_starts_from_cm_and_estimates_R():
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 3000, rng=1)
+    est = estimate(model, z, method="mle", structure=NoiseStructure(Q=[[0.5]]))
+    assert est.entry_names == ("R[0,0]",)
+    assert abs(est.entries[0] - 1.0) < 4 * est.standard_errors[0]
+
+
+def test_intervals_of_a_variance_never_reach_below_zero_nor_explode():
+    model = LinearModel([[0.9, 0.0], [0.0, 0.8]], np.eye(2))
+    z = simulate(model, np.diag([0.5, 0.4]), np.diag([1.0, 1e-6]), 2000, rng=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = estimate(model, z, method="mle", structure=NoiseStructure(Q="diagonal"))
+    lower, upper = est.confidence_intervals(0.95)
+    assert np.all(lower[est.variances] >= 0.0)
+    finite = np.isfinite(est.standard_errors)
+    assert np.all(upper[finite] <= est.entries[finite] + 10 * est.standard_errors[finite])
+
+
+def test_numeric_options_are_checked():
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 500, rng=1)
+    estimate(model, z, method="mle", max_iterations=np.int64(5))
+    for bad in (
+        dict(max_iterations=True),
+        dict(max_iterations=2.5),
+        dict(tolerance=0.0),
+        dict(riccati_tolerance=-1.0),
+        dict(riccati_tolerance="a"),
+    ):
+        with pytest.raises(ModelError, match=next(iter(bad))):
+            estimate(model, z, method="mle", **bad)
+    with pytest.raises(CovarianceError, match="undefined"):
+        log_likelihood(model, 0.0, 0.0, z)

@@ -26,8 +26,9 @@ P. de Jong, "The diffuse Kalman filter", Annals of Statistics 19 (1991).
 
 from __future__ import annotations
 
+import numbers
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal, NamedTuple, cast
 
 import numpy as np
@@ -55,7 +56,15 @@ from .._threads import blas_limited
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import as_covariance, as_time_series, data_scale
 from .._warnings import warn
-from ..exceptions import ConvergenceWarning, DataError, ModelError, NoiseCovError
+from ..exceptions import (
+    ConvergenceWarning,
+    CovarianceError,
+    DataError,
+    IdentifiabilityError,
+    ModelError,
+    NoiseCovError,
+    StartWarning,
+)
 from ._registry import Data, Estimator, Options, cli_option, documented, make_options, register
 from .cm import run_cm
 from .threeom import require_identifiable
@@ -150,6 +159,7 @@ class _Problem:
     ) -> None:
         self.model, self.z, self.u, self.x0 = model, z, u, x0
         self.initialization, self.P0 = start
+        self.first_error = _first_error(model, z, u, x0)
         self.structure = structure
         self.param_Q = _log_parametrisation(structure.Q, "Q")
         self.param_R = _log_parametrisation(structure.R, "R")
@@ -231,7 +241,14 @@ class _Problem:
         """One filter pass over the runs ``rows``; ``-inf`` where the model breaks down."""
         self.n_evaluations += 1
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            start = first_state(self.initialization, self.model, self.x0[rows], self.P0, noise)
+            start = first_state(
+                self.initialization,
+                self.model,
+                self.x0[rows],
+                self.P0,
+                noise,
+                self.first_error[rows],
+            )
             out = likelihood_pass(
                 self.model,
                 self.z[rows],
@@ -546,6 +563,7 @@ def _expected_information(
     usable = (
         np.all(n_scalars >= FISHER_ALL_THE_WAY)
         and not np.any(search.at_zero)
+        and not np.isnan(problem.z).any()  # the steady information counts every sample
         and np.all(np.isfinite(fisher))
     )
     if not usable:
@@ -564,9 +582,13 @@ def _expected_information(
     flat = np.zeros(runs, dtype=bool)
     for r in range(runs):
         inverse, flat[r] = _inverse_information(fisher[r], search.at_zero[r])
-        if not flat[r]:
-            covariance[r] = jac[r] @ inverse @ jac[r].T
+        if flat[r]:
+            return None  # ill-conditioned in log coordinates: the entries' own information
+        covariance[r] = jac[r] @ inverse @ jac[r].T
+        try:
             information[r] = np.linalg.inv(covariance[r])
+        except np.linalg.LinAlgError:
+            return None
     return _Uncertainty(information, covariance, flat)
 
 
@@ -655,13 +677,7 @@ def _starting_point(
         raise ModelError(f"start must be 'cm' or 'guess', got {o.start!r}.")
     guessed = o.Q0 is not None and o.R0 is not None
     if guessed and (o.start == "guess" or model.is_time_varying or missing):
-        Q0 = as_covariance(cast(ArrayLike, o.Q0), "Q0", model.n_noise)
-        R0 = as_covariance(cast(ArrayLike, o.R0), "R0", model.n_outputs)
-        return (
-            np.broadcast_to(Q0, (runs, *Q0.shape)),
-            np.broadcast_to(R0, (runs, *R0.shape)),
-            "Q0, R0",
-        )
+        return _guesses(model, o, runs, "Q0, R0")
     if model.is_time_varying or missing or o.start == "guess":
         why = (
             "start='guess' was asked for"
@@ -674,6 +690,32 @@ def _starting_point(
             f"method='mle' needs a starting point Q0=..., R0=... here ({why}; the correlation "
             "method's estimate is not available), e.g. the filter's current Q, R."
         )
+    try:
+        return _cm_start(model, data, o, runs, guessed)
+    except IdentifiabilityError:
+        raise  # a property of the model and structure: the MLE cannot see it either
+    except NoiseCovError as exc:
+        if not guessed:
+            raise ModelError(
+                f"method='mle' starts from the correlation method, which cannot start here "
+                f"({exc}); give a starting point Q0=..., R0=... (start='guess')."
+            ) from exc
+        return _guesses(model, o, runs, "Q0, R0 (the correlation method could not start)")
+
+
+def _guesses(
+    model: LinearModel, o: MLEOptions, runs: int, label: str
+) -> tuple[FloatArray, FloatArray, str]:
+    """``Q0``, ``R0`` as the start of every run."""
+    Q0 = as_covariance(cast(ArrayLike, o.Q0), "Q0", model.n_noise)
+    R0 = as_covariance(cast(ArrayLike, o.R0), "R0", model.n_outputs)
+    return np.broadcast_to(Q0, (runs, *Q0.shape)), np.broadcast_to(R0, (runs, *R0.shape)), label
+
+
+def _cm_start(
+    model: LinearModel, data: Data, o: MLEOptions, runs: int, guessed: bool
+) -> tuple[FloatArray, FloatArray, str]:
+    """The correlation method's estimate to start from (see :func:`_starting_point`)."""
     if guessed:
         Q, R = _cm_pass(model, data, o, {"Q0": o.Q0, "R0": o.R0}, runs)
         return Q, R, "correlation method with the steady-state gain of Q0, R0"
@@ -753,22 +795,25 @@ def run_mle(model: LinearModel, data: Data, options: MLEOptions) -> MLEEstimate:
     check_model(model)
     model.require_discrete("maximum likelihood")
     model.require_noise_inputs("maximum likelihood")
-    batch, ub, x0 = _checked_data(model, data)
-    zb = batch.runs
+    batch, ub, x0, unit = _checked_data(model, data)
     initialization, P0 = _initialization(model, o)
     structure = resolve_noise_structure(o.structure, model.n_noise, model.n_outputs)
     structure.require_free_parameters()
+    # Far from 1 the information (~ 1 / unit^4) would leave float64: work in scaled units,
+    # exactly (a power of two), and give everything back in the data's units.
+    zb, ub, x0 = batch.runs / unit, ub / unit, x0 / unit
+    P0 = None if P0 is None else P0 / unit**2
+    raw_structure, structure = structure, structure.scaled(unit**-2)
     n_scalars = (~np.isnan(zb)).sum(axis=(1, 2)).astype(np.float64)
     if float(n_scalars.min()) < structure.n_parameters:
         raise DataError(
             f"maximum likelihood needs at least as many measured values as parameters: "
             f"{int(n_scalars.min())} for {structure.n_parameters} parameters; use a longer log."
         )
-    for name, value in (("max_iterations", o.max_iterations), ("tolerance", o.tolerance)):
-        if not (isinstance(value, (int, float)) and value > 0):
-            raise ModelError(f"{name} must be a positive number, got {value!r}.")
+    _check_numbers(o)
     problem = _Problem(model, zb, ub, x0, (initialization, P0), structure, o.riccati_tolerance)
     Q0, R0, started_from = _starting_point(model, data, o, batch, bool(np.isnan(zb).any()))
+    Q0, R0 = Q0 / unit**2, R0 / unit**2
     if not model.is_time_varying:
         require_identifiable(model, problem.param_Q, problem.param_R, Q0[0], R0[0])
     scale = _variance_scales(model, zb, problem.kq, structure.n_parameters)
@@ -783,11 +828,113 @@ def run_mle(model: LinearModel, data: Data, options: MLEOptions) -> MLEEstimate:
         "riccati_tolerance": float(o.riccati_tolerance),
         "time_varying": model.is_time_varying,
     }
-    return _result(problem, search, batch, scale, n_scalars, fell_back, recorded)
+    _warn_far_start(problem)
+    scaled = _result(problem, search, batch, scale, n_scalars, fell_back, recorded)
+    return _in_data_units(scaled, problem, raw_structure, unit, n_scalars, batch)
 
 
-def _checked_data(model: LinearModel, data: Data) -> tuple[Batch, FloatArray, FloatArray]:
-    """The measurements (NaN = missing) as a batch, the inputs and ``x0`` per run."""
+def _in_data_units(
+    est: MLEEstimate,
+    problem: _Problem,
+    structure: ResolvedStructure,
+    unit: float,
+    n_scalars: FloatArray,
+    batch: Batch,
+) -> MLEEstimate:
+    """The estimate of data divided by ``unit``, in the data's own units."""
+    if unit == 1.0:
+        return est
+    square = unit**2
+    linear = np.array([p.kind == "linear" for p in problem._params()])
+    theta = np.where(
+        problem.is_log,
+        est.theta + np.log(square),
+        est.theta * np.where(linear, square, unit),
+    )
+    shift = batch.pick(n_scalars * np.log(unit))
+    with np.errstate(over="ignore", under="ignore"):
+        covariance = est.parameter_covariance * np.float64(square) * np.float64(square)
+        information = est.information / np.float64(square) / np.float64(square)
+    notes = est.notes
+    lost = np.isfinite(est.parameter_covariance) & (est.parameter_covariance != 0)
+    tiny = np.finfo(np.float64).tiny  # below it, subnormal numbers lose their digits
+    if np.any(lost & ((np.abs(covariance) < tiny) | ~np.isfinite(covariance))):
+        notes = (
+            *notes,
+            f"the parameter covariance leaves float64 in the data's units (data near "
+            f"{unit:.0e}), so standard errors read 0 or inf; estimate on rescaled data for them.",
+        )
+    return replace(
+        est,
+        Q=est.Q * square,
+        R=est.R * square,
+        theta=theta,
+        entries=est.entries * square,
+        parameter_covariance=covariance,
+        information=information,
+        log_likelihood=est.log_likelihood - shift,
+        aic=est.aic + 2.0 * shift,
+        bic=est.bic + 2.0 * shift,
+        structure=structure,
+        notes=notes,
+    )
+
+
+def _warn_far_start(problem: _Problem) -> None:
+    """StartWarning when the first measurement is more than :data:`FAR_START` standard
+    deviations from the start. The scale is taken from the data, not from the estimate
+    (which absorbs the jump): the prior spread ``H P0 H^T`` (known start) or the measurements'
+    own variance (stationary start), plus half the mean square of their differences."""
+    if problem.initialization == "diffuse":
+        return  # the diffuse directions take any start; the rest is stationary
+    z = problem.z
+    with np.errstate(invalid="ignore"):
+        steps = 0.5 * np.nanmean(np.diff(z, axis=1) ** 2, axis=1)  # (runs, p)
+        if problem.P0 is not None:
+            H = problem.model.at(0)[1]
+            spread = np.broadcast_to(np.diag(H @ problem.P0 @ H.T), steps.shape)
+        else:
+            spread = np.nanvar(z, axis=1)
+        scale = spread + steps
+        error = problem.first_error
+        seen = np.isfinite(error) & np.isfinite(scale) & (scale > 0)
+        nis = np.where(seen, error**2 / np.where(seen, scale, 1.0), 0.0).sum(axis=1)
+    far = nis > FAR_START**2 * np.maximum(seen.sum(axis=1), 1)
+    if np.any(far):
+        worst = float(np.sqrt(nis[far].max() / max(z.shape[2], 1)))
+        where = "" if z.shape[0] == 1 else f" in {int(far.sum())} of {z.shape[0]} run(s)"
+        warn(
+            f"the first measurement is about {worst:.3g} standard deviations from the start x0"
+            f"{', P0' if problem.P0 is not None else ' (stationary start)'}{where}: the "
+            "likelihood explains that jump with noise, so Q and R are biased by the start; "
+            "give x0 near the first state, a larger P0, or initialization='diffuse' (or remove "
+            "the data's mean if the model has none).",
+            StartWarning,
+        )
+
+
+#: Standard deviations of the first innovation beyond which the start is called far off.
+FAR_START = 100.0
+
+
+def _check_numbers(o: MLEOptions) -> None:
+    """max_iterations a positive integer, tolerance positive, riccati_tolerance >= 0."""
+    count = o.max_iterations
+    if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
+        raise ModelError(f"max_iterations must be a positive integer, got {count!r}.")
+    for name, value, least in (
+        ("tolerance", o.tolerance, "positive"),
+        ("riccati_tolerance", o.riccati_tolerance, "zero or positive (0: never settle)"),
+    ):
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+        ok = ok and np.isfinite(float(value)) and (value > 0 or (value == 0 and "zero" in least))
+        if not ok:
+            raise ModelError(f"{name} must be a finite number, {least}; got {value!r}.")
+
+
+def _checked_data(model: LinearModel, data: Data) -> tuple[Batch, FloatArray, FloatArray, float]:
+    """The measurements (NaN = missing) as a batch, the inputs and ``x0`` per run, and the
+    unit (a power of two, 1 unless the data's squares would leave float64)."""
     z = as_time_series(
         data.measurements,
         "measurements",
@@ -799,7 +946,7 @@ def _checked_data(model: LinearModel, data: Data) -> tuple[Batch, FloatArray, Fl
     zb = batch.runs
     if np.all(np.isnan(zb)):
         raise DataError("measurements are all missing (NaN); nothing to estimate from.")
-    data_scale(np.nan_to_num(zb))  # refuses data whose covariances leave float64
+    unit = data_scale(np.nan_to_num(zb))  # a power of two; refuses data beyond float64
     if model.n_steps is not None and zb.shape[1] > model.n_steps:
         raise ModelError(
             f"measurements have {zb.shape[1]} samples but the time-varying model only "
@@ -811,7 +958,7 @@ def _checked_data(model: LinearModel, data: Data) -> tuple[Batch, FloatArray, Fl
     x0 = np.broadcast_to(
         as_initial_state(model, data.x0, zb.shape[:1]), (zb.shape[0], model.n_states)
     )
-    return batch, np.asarray(ub), x0
+    return batch, np.asarray(ub), x0, unit
 
 
 def _maximise(
@@ -886,13 +1033,21 @@ def first_state(
     x0: FloatArray,
     P0: FloatArray | None,
     noise: NoiseDerivatives,
+    first_error: FloatArray | None = None,
 ) -> Start:
-    """The distribution of the first state for a start ``kind`` (see :class:`MLEOptions`)."""
+    """The distribution of the first state for a start ``kind`` (see :class:`MLEOptions`);
+    ``first_error`` centres a diffuse start on the first measurement."""
     if kind == "known" and P0 is not None:
         return known_start(x0, P0, x0.shape[0], noise.n_parameters)
     if kind == "diffuse":
-        return diffuse_start(model, x0, noise)
+        return diffuse_start(model, x0, noise, first_error)
     return stationary_start(model, x0, noise)
+
+
+def _first_error(model: LinearModel, z: FloatArray, u: FloatArray, x0: FloatArray) -> FloatArray:
+    """``z[0] - H x0 - D u[0]`` of each run (NaN where an entry is missing)."""
+    H, D = model.at(0)[1], model.at(0)[4]
+    return np.asarray(z[:, 0] - x0 @ H.T - u[:, 0] @ D.T)
 
 
 def _result(
@@ -994,7 +1149,7 @@ def _notes(
     if np.any(uncertainty.flat):
         where = "" if batch.single else f" in {int(uncertainty.flat.sum())} run(s)"
         notes.append(
-            f"the observed information is singular{where}: the likelihood is flat in some "
+            f"the information is singular{where}: the likelihood is flat in some "
             "direction, so those standard errors are NaN (fix a parameter or use a simpler "
             "structure)."
         )
@@ -1067,8 +1222,20 @@ def log_likelihood(
         np.zeros((runs, 0, *Q_arr.shape)),
         np.zeros((runs, 0, *R_arr.shape)),
     )
-    start = first_state(kind, model, x, P0_arr, noise)
-    out = likelihood_pass(model, zb, np.asarray(ub), start, noise, with_score=False)
+    if model.n_steps is not None and zb.shape[1] > model.n_steps:
+        raise ModelError(
+            f"measurements have {zb.shape[1]} samples but the time-varying model only "
+            f"{model.n_steps} steps."
+        )
+    start = first_state(kind, model, x, P0_arr, noise, _first_error(model, zb, ub, x))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        out = likelihood_pass(model, zb, np.asarray(ub), start, noise, with_score=False)
+    if not np.all(np.isfinite(out.log_likelihood)):
+        raise CovarianceError(
+            "the log-likelihood is undefined for this Q and R: an innovation covariance is "
+            "singular or not finite (R = 0 with no process noise reaching a measured output, "
+            "or covariances beyond float64); give an R with positive variances."
+        )
     value = batch.pick(out.log_likelihood)
     return float(value) if batch.single else value
 
@@ -1147,7 +1314,10 @@ def estimate_mle(
     Works for time-invariant and time-varying models, with known inputs, missing
     measurements (NaN rows or entries, masked arrays, None) and a batch of logs
     (all runs stepped together). Starts from the correlation method's estimate
-    (K = 0 predictor) unless ``Q0`` and ``R0`` are given.
+    (two passes, the second with the gain of the first, or one with the gain of
+    ``Q0``, ``R0`` when they are given); with missing measurements or a
+    time-varying model, where CM is not available, ``Q0`` and ``R0`` are required
+    and are the start.
 
     Parameters
     ----------
@@ -1181,6 +1351,8 @@ def estimate_mle(
         A run that did not converge.
     ShortLogWarning
         A standard error above half its parameter's size.
+    StartWarning
+        The first measurement far outside the prior ``x0``, ``P0``.
 
     Examples
     --------
