@@ -491,6 +491,8 @@ def test_data_far_from_unity_give_the_same_answer_in_their_units(unit):
     assert scaled.log_likelihood == pytest.approx(
         plain.log_likelihood - n * np.log(unit), rel=1e-12
     )
+    direct = log_likelihood(model, plain.Q * unit**2, plain.R * unit**2, z * unit)
+    assert direct == pytest.approx(scaled.log_likelihood, rel=1e-9)
 
 
 def test_a_diffuse_level_does_not_lose_digits_at_a_large_offset():

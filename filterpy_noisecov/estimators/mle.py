@@ -1200,33 +1200,19 @@ def log_likelihood(
     True
     """
     check_model(model)
-    z = as_time_series(
-        measurements,
-        "measurements",
-        model.n_outputs,
-        channel_name="n_outputs",
-        allow_missing=True,
-    )
-    batch = Batch.of(z)
-    zb = batch.runs
-    Q_arr = as_covariance(Q, "Q", model.n_noise)
-    R_arr = as_covariance(R, "R", model.n_outputs)
-    u = as_inputs(model, inputs, zb if inputs is None or np.ndim(inputs) == 3 else z)
-    ub = np.broadcast_to(u if u.ndim == 3 else u[None], (*zb.shape[:-1], model.n_inputs))
+    batch, ub, x, unit = _checked_data(model, Data(measurements, inputs, x0))
+    Q_arr = as_covariance(Q, "Q", model.n_noise) / unit**2
+    R_arr = as_covariance(R, "R", model.n_outputs) / unit**2
+    zb, ub, x = batch.runs / unit, ub / unit, x / unit  # exact: a power of two
     runs = zb.shape[0]
-    x = np.broadcast_to(as_initial_state(model, x0, zb.shape[:1]), (runs, model.n_states))
     kind, P0_arr = _initialization(model, MLEOptions(P0=P0))
+    P0_arr = None if P0_arr is None else P0_arr / unit**2
     noise = NoiseDerivatives(
         np.broadcast_to(Q_arr, (runs, *Q_arr.shape)),
         np.broadcast_to(R_arr, (runs, *R_arr.shape)),
         np.zeros((runs, 0, *Q_arr.shape)),
         np.zeros((runs, 0, *R_arr.shape)),
     )
-    if model.n_steps is not None and zb.shape[1] > model.n_steps:
-        raise ModelError(
-            f"measurements have {zb.shape[1]} samples but the time-varying model only "
-            f"{model.n_steps} steps."
-        )
     start = first_state(kind, model, x, P0_arr, noise, _first_error(model, zb, ub, x))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         out = likelihood_pass(model, zb, np.asarray(ub), start, noise, with_score=False)
@@ -1236,7 +1222,7 @@ def log_likelihood(
             "singular or not finite (R = 0 with no process noise reaching a measured output, "
             "or covariances beyond float64); give an R with positive variances."
         )
-    value = batch.pick(out.log_likelihood)
+    value = batch.pick(out.log_likelihood - out.n_observed * np.log(unit))
     return float(value) if batch.single else value
 
 
