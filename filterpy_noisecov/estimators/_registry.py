@@ -32,10 +32,12 @@ __all__ = [
     "Estimator",
     "Options",
     "cli_option",
+    "count_flag",
     "documented",
     "get",
     "make_options",
     "methods",
+    "positive_flag",
     "register",
     "unregister",
 ]
@@ -58,6 +60,26 @@ class Data:
     measurements: ArrayLike
     inputs: ArrayLike | None = None
     x0: ArrayLike | None = None
+
+
+def count_flag(minimum: int) -> Callable[[str], int]:
+    """A command-line parser of integers of at least ``minimum``."""
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < minimum:
+            raise ValueError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def positive_flag(text: str) -> float:
+    """A command-line parser of finite positive numbers."""
+    value = float(text)
+    if not 0 < value < float("inf"):
+        raise ValueError(f"expected a positive number, got {text!r}")
+    return value
 
 
 def cli_option(default: Any, parse: Callable[[str], Any], help: str) -> Any:

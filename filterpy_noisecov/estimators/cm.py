@@ -62,7 +62,17 @@ from ._refine import (
     check_tolerance,
     refined,
 )
-from ._registry import Data, Estimator, Options, cli_option, documented, make_options, register
+from ._registry import (
+    Data,
+    Estimator,
+    Options,
+    cli_option,
+    count_flag,
+    documented,
+    make_options,
+    positive_flag,
+    register,
+)
 from ._solve import Constraint, check_constraint, cm_parameter_covariance, solve_cm
 
 __all__ = [
@@ -81,23 +91,6 @@ __all__ = [
     "observability_index",
     "run_cm",
 ]
-
-
-def _count_flag(minimum: int) -> Any:
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < minimum:
-            raise ValueError(f"expected an integer >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
-def _positive_flag(text: str) -> float:
-    value = float(text)
-    if not 0 < value < float("inf"):
-        raise ValueError(f"expected a positive number, got {text!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -140,16 +133,16 @@ class CMOptions(Options):
     """
 
     filter_gain: ArrayLike | None = None
-    n_lags: int | None = cli_option(None, _count_flag(1), "autocovariance lags (default: n + 1)")
-    burn_in: int | None = cli_option(None, _count_flag(0), "innovations dropped at the start")
+    n_lags: int | None = cli_option(None, count_flag(1), "autocovariance lags (default: n + 1)")
+    burn_in: int | None = cli_option(None, count_flag(0), "innovations dropped at the start")
     constraint: Constraint = "psd"
     rank_rtol: float = DEFAULT_RANK_RTOL
     refine: bool = False
     max_iterations: int = cli_option(
-        DEFAULT_MAX_ITERATIONS, _count_flag(1), "most refinement passes (5)"
+        DEFAULT_MAX_ITERATIONS, count_flag(1), "most refinement passes (5)"
     )
     tolerance: float = cli_option(
-        DEFAULT_TOLERANCE, _positive_flag, "refinement stops below this many standard errors"
+        DEFAULT_TOLERANCE, positive_flag, "refinement stops below this many standard errors"
     )
 
     TUNING: ClassVar[dict[str, Any]] = {"refine": True}

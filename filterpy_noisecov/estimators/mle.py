@@ -65,7 +65,17 @@ from ..exceptions import (
     NoiseCovError,
     StartWarning,
 )
-from ._registry import Data, Estimator, Options, cli_option, documented, make_options, register
+from ._registry import (
+    Data,
+    Estimator,
+    Options,
+    cli_option,
+    count_flag,
+    documented,
+    make_options,
+    positive_flag,
+    register,
+)
 from .cm import run_cm
 from .threeom import require_identifiable
 
@@ -89,13 +99,6 @@ DIFFERENCE_STEP = 1e-5
 BOUNDARY_SHARE = 1e-3
 #: Most halvings of a Newton step before the run falls back to a quasi-Newton search.
 MAX_HALVINGS = 30
-
-
-def _count_flag(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise ValueError(f"expected an integer >= 1, got {value}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -137,9 +140,11 @@ class MLEOptions(Options):
     P0: ArrayLike | None = None
     initialization: Initialization = "auto"
     start: Literal["cm", "guess"] = "cm"
-    max_iterations: int = cli_option(50, _count_flag, "most Newton iterations (50)")
+    max_iterations: int = cli_option(50, count_flag(1), "most Newton iterations (50)")
     tolerance: float = cli_option(
-        DEFAULT_TOLERANCE, float, "Newton stops below this log-likelihood gain per value (1e-12)"
+        DEFAULT_TOLERANCE,
+        positive_flag,
+        "Newton stops below this log-likelihood gain per value (1e-12)",
     )
     riccati_tolerance: float = RICCATI_TOLERANCE
 
