@@ -97,6 +97,7 @@ def solve_cm(
     burn_in: int,
     scale2: float = 1.0,
     facts: GainFacts | None = None,
+    sample_covariance: FloatArray | None = None,
 ) -> CMEstimate:
     """Solve the (constrained) least squares for one or many autocovariance stacks.
 
@@ -105,7 +106,10 @@ def solve_cm(
     back, so solvers never see numbers near the ends of float64. Large or tiny
     given autocovariances are scaled the same way. ``facts`` are the
     :class:`~filterpy_noisecov.estimators._memo.GainFacts` of the design's model
-    and gain, when the caller already has them.
+    and gain, when the caller already has them. ``sample_covariance`` (``(rows, rows)``
+    or one per run, in the units of ``autocovariance``) is the covariance of the
+    vectorised autocovariances when it is known from the data (gapped logs); without it
+    the parameter covariance comes from Bartlett's formula.
     """
     check_constraint(constraint)
     batch = Batch.of(autocovariance, base_ndim=3)
@@ -117,7 +121,8 @@ def solve_cm(
     rhs = (C - scaled.offset).reshape(C.shape[0], -1)
     sol = _least_squares(scaled, rhs, constraint)
     n_used = n_samples - burn_in
-    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2, facts)
+    given = None if sample_covariance is None else sample_covariance / extra**4
+    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2, facts, given)
     structure = scaled.structure
     Q, R = structure.split(sol.theta)
     Q_u, R_u = structure.split(sol.theta_unconstrained)
@@ -195,11 +200,24 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
 
 
 def _uncertainty(
-    design: CMDesign, sol: _Solution, n_used: int, scale2: float, facts: GainFacts | None
+    design: CMDesign,
+    sol: _Solution,
+    n_used: int,
+    scale2: float,
+    facts: GainFacts | None,
+    sample_covariance: FloatArray | None = None,
 ) -> tuple[FloatArray, BoolArray, tuple[str, ...]]:
     """Parameter covariance, boundary flags and notes; the short-log and boundary warnings."""
     structure = design.structure
-    covariance, notes = _parameter_covariance(design, sol.theta, n_used, facts)
+    if sample_covariance is None:
+        covariance, notes = _parameter_covariance(design, sol.theta, n_used, facts)
+    else:  # Cov(theta) = A^+ Cov(C_hat) A^+T
+        pinv = np.linalg.pinv(design.matrix)
+        k = pinv.shape[0]
+        covariance = np.broadcast_to(
+            pinv @ sample_covariance @ pinv.T, (sol.theta.shape[0], k, k)
+        ).copy()
+        notes = ("standard errors from batch means of the lag products",)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
     if np.any(sol.active):  # only constrained runs can sit on the boundary
         Q, R = structure.split(sol.theta)

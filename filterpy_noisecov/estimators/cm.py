@@ -37,6 +37,7 @@ from .._threads import blas_limited
 from .._validation import (
     as_covariance,
     as_float_array,
+    as_matrix,
     as_time_series,
     check_count,
     check_informative,
@@ -45,6 +46,7 @@ from .._validation import (
 )
 from .._warnings import warn
 from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
+from ._cm_gaps import GappedPass, time_varying_gains
 from ._design import (
     DEFAULT_RANK_RTOL,
     check_rank_rtol,
@@ -245,13 +247,28 @@ def _check_refinement_options(o: CMOptions, refining: bool) -> None:
 def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     """The correlation method's entry function (see :func:`estimate_cm`)."""
     check_model(model)
-    for need in (model.require_discrete, model.require_time_invariant, model.require_noise_inputs):
+    for need in (model.require_discrete, model.require_noise_inputs):
         need("the correlation method")
     o = options
-    z = as_time_series(data.measurements, "measurements", model.n_outputs, channel_name="n_outputs")
-    start_gain, gain_source, notes = resolve_gain(model, o.filter_gain, o.Q0, o.R0, z.shape[-2])
-    check_informative(z, "measurements")
-    one_pass = _Pass.of(model, data, z, o)
+    z = as_time_series(
+        data.measurements,
+        "measurements",
+        model.n_outputs,
+        channel_name="n_outputs",
+        allow_missing=True,
+    )
+    gapped = model.is_time_varying or bool(np.isnan(z).any())
+    one_pass: _Pass | GappedPass
+    if gapped:  # the time-varying design of the gap pattern (or of the model)
+        start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2])
+        refining = check_refine(o.refine, z.ndim == 3)
+        _check_refinement_options(o, refining)
+        recorded = _recorded_options(model, data, o, refining, None)
+        one_pass = GappedPass.of(model, data, z, o, refining, recorded)
+    else:
+        start_gain, gain_source, notes = resolve_gain(model, o.filter_gain, o.Q0, o.R0, z.shape[-2])
+        check_informative(z, "measurements")
+        one_pass = _Pass.of(model, data, z, o)
     if not one_pass.refining:
         est = one_pass(start_gain, gain_source)
         if o.filter_gain is None and z.ndim == 2:
@@ -278,6 +295,58 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         tolerance,
         start_covariances,
     )
+
+
+def _recorded_options(
+    model: LinearModel, data: Data, o: CMOptions, refining: bool, lags: int | None
+) -> dict[str, Any]:
+    """The checked options a CM result records (``lags`` None: checked here, default later)."""
+    check_constraint(o.constraint)
+    if lags is None and o.n_lags is not None:
+        lags = check_lags(o.n_lags)
+    if o.burn_in is not None:
+        check_count(o.burn_in, "burn_in", minimum=0)
+    return {
+        "n_lags": lags,
+        "constraint": o.constraint,
+        "rank_rtol": check_rank_rtol(o.rank_rtol),
+        "x0_given": data.x0 is not None,
+        "inputs_given": data.inputs is not None,
+        "refine": refining,
+        "max_iterations": check_count(o.max_iterations, "max_iterations"),
+        "tolerance": check_tolerance(o.tolerance),
+    }
+
+
+def _gapped_gain(
+    model: LinearModel, o: CMOptions, n_samples: int
+) -> tuple[FloatArray, str, tuple[str, ...]]:
+    """The innovation filter's gain for a gapped log or a time-varying model.
+
+    A time-invariant model takes the gap-free choice (the gain is the same; the filter
+    masks it through the gaps). A time-varying one takes a given constant gain as it is,
+    or the Kalman gains of ``Q0``, ``R0`` along the model (one per step).
+    """
+    if not model.is_time_varying:
+        return resolve_gain(model, o.filter_gain, o.Q0, o.R0, n_samples)
+    if o.filter_gain is not None:
+        if o.Q0 is not None or o.R0 is not None:
+            raise ModelError(
+                "pass either filter_gain or the initial guesses Q0 and R0, not both: the "
+                "guesses only serve to compute the filter's gains."
+            )
+        L = as_matrix(o.filter_gain, "filter_gain", (model.n_states, model.n_outputs))
+        return L, "given filter gain", ()
+    if o.Q0 is None or o.R0 is None:
+        raise ModelError(
+            "the correlation method needs an innovation filter: pass filter_gain (filter form, "
+            "(n_states, n_outputs)) or both Q0 and R0 (their Kalman gains along the "
+            "time-varying model are used)."
+        )
+    Q0 = as_covariance(o.Q0, "Q0", model.n_noise)
+    R0 = as_covariance(o.R0, "R0", model.n_outputs, positive_definite=True)
+    gains = time_varying_gains(model, Q0, R0, n_samples)
+    return gains, "Kalman gains of Q0, R0 along the time-varying model", ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -307,19 +376,9 @@ class _Pass:
             z, u, start = z / scale, u / scale, start / scale
         lags = default_lags(model) if o.n_lags is None else check_lags(o.n_lags)
         fixed_burn = None if o.burn_in is None else check_count(o.burn_in, "burn_in", minimum=0)
-        check_constraint(o.constraint)
         refining = check_refine(o.refine, z.ndim == 3)
         _check_refinement_options(o, refining)
-        recorded = {
-            "n_lags": lags,
-            "constraint": o.constraint,
-            "rank_rtol": check_rank_rtol(o.rank_rtol),
-            "x0_given": data.x0 is not None,
-            "inputs_given": data.inputs is not None,
-            "refine": refining,
-            "max_iterations": check_count(o.max_iterations, "max_iterations"),
-            "tolerance": check_tolerance(o.tolerance),
-        }
+        recorded = _recorded_options(model, data, o, refining, lags)
         return cls(model, z, u, start, scale, lags, fixed_burn, o, refining, recorded)
 
     def __call__(self, L: FloatArray, source: str) -> CMEstimate:
