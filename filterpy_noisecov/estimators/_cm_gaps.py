@@ -319,8 +319,11 @@ def estimate_from_sums(
             mean = np.where(n > 0, expected / np.maximum(n, 1.0), 0.0)  # (cols, lags, p, p)
         matrix = np.delete(mean, [k_q, mean.shape[0] - 1], axis=0).reshape(mean.shape[0] - 2, -1).T
         offset = mean[k_q] + mean[-1]
+        # A column at round-off level next to the others is a parameter the pattern hides
+        # (e.g. R[0,1] of sensors never observed together), not a weak one.
+        bounds = np.full(matrix.shape[1], float(np.linalg.norm(matrix, axis=0).max(initial=0.0)))
         report, factor = factored_rank_test(
-            matrix, structure.names, rtol, symmetric_block=lag_zero_block(model.n_outputs)
+            matrix, structure.names, rtol, bounds, symmetric_block=lag_zero_block(model.n_outputs)
         )
         if not report.identifiable:
             raise _pattern_unidentifiable(report, structure, n_samples)

@@ -15,9 +15,9 @@ with the earlier sample's mask folded into ``Y`` when the pair is formed. All of
 linear in ``(Q, R)``, so the expected *sums over the observed pairs* of the sample lag
 products are ``A theta + offset`` with columns from one recursion per basis matrix
 (vectorised over the basis and the runs): the least-squares design of the gapped log
-(LTV-ALS in Rawlings' group). The recursion starts at the stationary covariance of the
-gap-free filter of the same ``(Q, R)`` (what the gap-free design assumes throughout), and
-jumps over gap-free stretches once it is back at that steady state. Cost ``O(N k n^3)``
+(LTV-ALS in Rawlings' group). The recursion starts from a zero covariance (the burn-in
+drops the start's transient), and jumps over gap-free stretches once it is at their
+steady state. Cost ``O(N k n^3)``
 for ``k`` parameters, memory ``O(k n^2 n_lags)`` per run; no ``n^4`` arrays.
 """
 
@@ -85,16 +85,21 @@ def expected_lag_sums(
     Q_cols = np.concatenate([Q_basis, np.zeros((c2, g, g))])
     varying = model.is_time_varying or gains.ndim == 3
     F0, H0, G0, L0 = (step_matrix(m, 0) for m in (model.F, model.H, model.G, gains))
-    # Start at the gap-free filter's stationary covariance (the steady state of step 0).
+    # The recursion starts from a zero prediction-error covariance: the start of a real
+    # log is unknown, the burn-in drops its transient, and a start that carried (Q, R)
+    # (say the gap-free steady state) would hand the design information the gap pattern
+    # hides, such as R[0,1] of sensors never observed together.
+    P_start = np.zeros((cols, n, n))
+    if not varying and n <= KRONECKER_MAX_STATES:
+        out = _blocked_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, P_start)
+        return out[0] if single else out
+    # The gap-free steady state, which a long gap-free stretch jumps to once it is there.
     A_full = F0 - F0 @ L0 @ H0
     K_full = F0 @ L0
     P_steady = _stationary(A_full, G0 @ Q_cols @ G0.T + K_full @ R_cols @ K_full.T)
-    if not varying and n <= KRONECKER_MAX_STATES:
-        out = _blocked_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, P_steady)
-        return out[0] if single else out
     Y_steady = _steady_lags(A_full, K_full, H0, P_steady, R_cols, n_lags)
     lag0_steady = H0 @ P_steady @ H0.T + R_cols
-    P = np.broadcast_to(P_steady, (runs, cols, n, n)).copy()
+    P = np.broadcast_to(P_start, (runs, cols, n, n)).copy()
     Y = np.zeros((runs, cols, max(n_lags - 1, 0), n, p))
     sums = np.zeros((runs, cols, n_lags, p, p))
     weights = obs.astype(np.float64)
