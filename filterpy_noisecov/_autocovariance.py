@@ -44,7 +44,9 @@ def sample_autocovariance(
     """Sample autocovariances ``C_hat[j] = 1/(N_d - j) sum_k e[k+j] e[k]^T``.
 
     The first ``burn_in`` innovations are dropped, leaving ``N_d`` samples;
-    no mean is removed (innovations are zero-mean by construction). The cost
+    no mean is removed (innovations are zero-mean by construction). NaN marks
+    a missing innovation: each lag then averages over the pairs that exist
+    (NaN where none does). The cost
     is ``O(N_d p^2 n_lags)`` with one matrix product per lag.
 
     Parameters
@@ -83,10 +85,19 @@ def sample_autocovariance(
             f"{n_kept} innovations remain after burn_in = {burn_in}, fewer than n_lags = {lags}; "
             "use a longer log, fewer lags or a shorter burn-in."
         )
-    if not np.all(np.isfinite(kept)):
+    if np.isinf(kept).any():
         raise DataError(
-            "innovations contain NaN or infinite values; missing samples are not supported yet."
+            "innovations contain infinite values; mark a missing innovation as NaN (it is "
+            "then left out of every lag product)."
         )
+    missing = np.isnan(kept)
+    if missing.any():  # the average over the pairs that exist
+        from ._gapped_filter import ObservedPattern, masked_lag_sums  # it builds on this module
+
+        pattern = ObservedPattern.of(kept)
+        scale = data_scale(pattern.filled, float(np.sqrt(np.mean(kept[~missing] ** 2))))
+        sums = masked_lag_sums(pattern.filled / scale, pattern.observed, lags, 0, 1)
+        return sums.autocovariance * scale**2
     scale = data_scale(kept)  # exact power of two: products of data near 1e154 stay finite
     return lagged_products(kept / scale, lags) * scale**2
 

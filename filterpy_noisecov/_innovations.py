@@ -34,10 +34,15 @@ def innovations(
     :mod:`filterpy_noisecov._filters`), with no Python loop over samples and
     bounded temporaries, and a leading batch axis runs many logs at once.
 
+    Missing entries (NaN, None or masked) do not correct the state: the filter
+    updates with the observed part of a vector and predicts open-loop through a
+    missing step; their innovations are NaN.
+
     Parameters
     ----------
     model : LinearModel
     measurements : (N, p) or (n_runs, N, p) array_like
+        NaN marks a missing entry.
     filter_gain : (n, p) array_like
         Filter-form gain ``L``; ``F - F L H`` must be stable.
     inputs : (N, m) or (n_runs, N, m) array_like, optional
@@ -59,10 +64,19 @@ def innovations(
     array([1.   , 0.55 , 0.3475])
     """
     model.require_discrete("the innovation filter")
-    z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
+    z = as_time_series(
+        measurements, "measurements", model.n_outputs, channel_name="n_outputs", allow_missing=True
+    )
     L = check_filter_gain(model, filter_gain)
     u = as_inputs(model, inputs, z)
     start = as_initial_state(model, x0, z.shape[:-2])
+    missing = np.isnan(z)
+    if missing.any():
+        from ._gapped_filter import ObservedPattern, gapped_innovations  # it builds on this one
+
+        e = gapped_innovations(model, ObservedPattern.of(z), L, u, start)
+        e[missing] = np.nan  # no innovation where nothing was measured
+        return e
     return filtered_innovations(model, z, L, u, start)
 
 

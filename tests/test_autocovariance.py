@@ -36,8 +36,14 @@ def test_sample_autocovariance_errors():
         sample_autocovariance(np.ones((10, 1)), 0)
     with pytest.raises(DimensionError, match="burn_in must be a non-negative integer"):
         sample_autocovariance(np.ones((10, 1)), 2, burn_in=-1)
-    with pytest.raises(DataError, match="missing samples are not supported yet"):
+    with pytest.raises(DataError, match="innovations contain infinite values"):
         sample_autocovariance(np.array([[1.0], [np.inf], [0.0]]), 2)
+
+
+def test_sample_autocovariance_averages_over_the_pairs_that_exist():
+    e = np.array([[1.0], [np.nan], [3.0], [2.0]])
+    C = sample_autocovariance(e, 3)
+    np.testing.assert_allclose(C[:, 0, 0], [(1 + 9 + 4) / 3, 3 * 2 / 1, 1 * 3 / 1])
 
 
 @given(nst.problems(max_states=3, max_outputs=2))

@@ -430,12 +430,14 @@ def test_k0_on_unstable_f_is_refused():
     assert est.Q.shape == (1, 1)
 
 
-def test_nan_measurements_are_refused(seed_model):
-    z = simulate(seed_model, 0.5, 1.0, 100, rng=0)
+def test_nan_measurements_are_missing_samples(seed_model):
+    z = simulate(seed_model, 0.5, 1.0, 20_000, rng=0)
     z[17] = np.nan
-    with pytest.raises(
-        DataError, match=r"first at sample 17.*missing samples are not supported yet"
-    ):
+    est = estimate(seed_model, z, filter_gain=[[0.2]])
+    assert any("19999 of 20000 measurement entries observed" in n for n in est.notes)
+    assert np.all(np.abs(est.theta - [0.5, 1.0]) < 4 * est.standard_errors)
+    z[18] = np.inf
+    with pytest.raises(DataError, match="infinite value"):
         estimate(seed_model, z, filter_gain=[[0.2]])
 
 

@@ -137,9 +137,9 @@ def test_innovations_do_not_touch_inputs():
             r"rho\(F - K_p H\) = 2.7 >= 1",
         ),
         (
-            lambda m: innovations(m, [[1.0], [np.nan]], filter_gain=[[0.1]]),
+            lambda m: innovations(m, [[1.0], [np.inf]], filter_gain=[[0.1]]),
             DataError,
-            "first at sample 1.*missing samples are not supported yet",
+            "1 infinite value",
         ),
         (
             lambda m: innovations(m, np.ones((10, 1)), filter_gain=[[0.1]], x0=[1.0, 2.0]),
@@ -201,3 +201,11 @@ def test_undetectable_unstable_mode_has_no_gain():
     model = LinearModel(np.diag([1.2, 0.5]), [[0.0, 1.0]])
     with pytest.raises(ModelError, match="no stabilising steady-state Kalman gain"):
         steady_state_gain(model, np.eye(2), [[1.0]])
+
+
+def test_missing_measurements_have_no_innovation_and_do_not_correct():
+    model = LinearModel([[0.9]], [[1.0]])
+    e = innovations(model, [[1.0], [np.nan], [1.0]], filter_gain=[[0.5]])
+    # x[1|0] = 0.9 * 0.5 = 0.45; no update at step 1, so x[2|1] = 0.9 * 0.45 = 0.405
+    assert e[0, 0] == 1.0 and np.isnan(e[1, 0])
+    np.testing.assert_allclose(e[2, 0], 1.0 - 0.405)
