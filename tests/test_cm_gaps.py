@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import filterpy_noisecov.estimators._design_tv as design_tv
-from filterpy_noisecov import LinearModel, NoiseStructure, estimate_cm, simulate
+from filterpy_noisecov import LinearModel, NoiseStructure, estimate, estimate_cm, simulate
 from filterpy_noisecov._autocovariance import AutocovarianceMap
 from filterpy_noisecov._gapped_filter import ObservedPattern, _stepped, gapped_innovations
 from filterpy_noisecov.estimators import cm as cm_module
@@ -228,9 +228,8 @@ def test_multirate_two_sensor_monte_carlo():
     _assert_unbiased_with_honest_errors(theta, se, np.array([0.4, 0.5, 0.1, 0.8]))
 
 
-def test_time_varying_model_monte_carlo():
-    """A model whose F and H change over time (no gaps): CM is unbiased with honest errors."""
-    N = 1500
+def _time_varying_model(N: int) -> LinearModel:
+    """F[0,0] and H[0,1] change periodically over the log."""
     k = np.arange(N)
     F = np.empty((N, 2, 2))
     F[:] = [[0.8, 0.2], [-0.1, 0.7]]
@@ -238,14 +237,26 @@ def test_time_varying_model_monte_carlo():
     H = np.empty((N, 1, 2))
     H[:, 0, 0] = 1.0
     H[:, 0, 1] = 0.5 + 0.5 * np.cos(2 * np.pi * k / 200)
-    model = LinearModel(F, H, G=[[1.0], [0.3]])
-    z = simulate(model, 0.5, 1.0, N, n_runs=300, rng=41)
+    return LinearModel(F, H, G=[[1.0], [0.3]])
+
+
+def test_time_varying_model_monte_carlo():
+    """A model whose F and H change over time (no gaps): CM is unbiased with honest errors,
+    and agrees with 3-OM on the same runs within their combined standard errors."""
+    model = _time_varying_model(1500)
+    z = simulate(model, 0.5, 1.0, 1500, n_runs=300, rng=41)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         est = estimate_cm(model, z, Q0=1.0, R0=1.0, constraint="none")
-    _assert_unbiased_with_honest_errors(
-        np.asarray(est.theta), np.asarray(est.standard_errors), np.array([0.5, 1.0])
-    )
+        three = estimate(model, z, method="threeom", Q0=1.0, R0=1.0)
+    theta, se = np.asarray(est.theta), np.asarray(est.standard_errors)
+    _assert_unbiased_with_honest_errors(theta, se, np.array([0.5, 1.0]))
+    # Run by run the two differ by less than their combined standard error allows (the
+    # difference of two estimates from the same data has at most that spread). 3-OM's
+    # mean is not tested here: a recursive approximation, it is off by ~3 % on 1500 samples.
+    diff = theta - np.asarray(three.entries)  # linear coordinates (3-OM's theta are logs)
+    combined = np.sqrt(se**2 + np.asarray(three.standard_errors) ** 2)
+    assert np.all(np.mean(np.abs(diff) < 2 * combined, axis=0) > 0.95)
 
 
 def test_sensors_never_observed_together_cannot_give_their_cross_covariance():

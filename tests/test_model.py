@@ -118,8 +118,9 @@ def test_time_varying_model():
     F_k, H_k, G_k, _, _ = model.at(3)
     assert np.allclose(H_k, [[1.0, 0.3]]) and np.array_equal(F_k, np.eye(2) * 0.9)
     assert np.array_equal(G_k, np.eye(2))
-    with pytest.raises(ModelError, match="the correlation method needs a time-invariant model"):
-        estimate(model, np.ones((20, 1)), filter_gain=np.zeros((2, 1)))
+    z = np.random.default_rng(0).standard_normal((20, 1))
+    with pytest.raises(ModelError, match="refine=True re-estimates with steady-state gains"):
+        estimate(model, z, Q0=np.eye(2), R0=1.0, refine=True)
     same = LinearModel.from_callables(np.eye(2) * 0.9, lambda k: [[1.0, 0.1 * k]], 20)
     assert np.array_equal(same.H, model.H)
     assert "n_steps=20" in repr(model)
