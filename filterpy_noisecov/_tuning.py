@@ -19,6 +19,7 @@ import scipy.stats
 
 from ._arguments import closed_loop_matrix
 from ._autocovariance import AutocovarianceMap
+from ._filters import SchurFilter
 from ._gain import SteadyStateGain, UsableFilter, burn_in_for, usable_filter
 from ._innovations import filtered_innovations
 from ._linalg import FloatArray
@@ -27,9 +28,9 @@ from ._result import NoiseCovEstimate, freeze_arrays, jsonable
 from ._uncertainty import WEAK_K_SIGMA, weak_directions
 from ._warnings import warn
 from .diagnostics import WhitenessReport, plot_autocorrelation, whiteness
-from .exceptions import NoiseCovError, TuningWarning
+from .exceptions import DimensionError, NoiseCovError, TuningWarning
 
-__all__ = ["TEST_LEVEL", "TuningReport", "tuning_report"]
+__all__ = ["TEST_LEVEL", "TuningReport", "diagnose", "standardised_innovations", "tuning_report"]
 
 #: A tuned filter whose innovations fail a test at this level gets a TuningWarning.
 TEST_LEVEL = 1e-3
@@ -160,17 +161,114 @@ def diagnose(
     *,
     inputs: FloatArray | None,
     x0: FloatArray | None,
+    noise: tuple[FloatArray, FloatArray] | None = None,
 ) -> WhitenessReport:
-    """Whiteness and NIS of a steady-state filter's innovations on the data."""
+    """Whiteness and NIS of the filter of ``gain`` on the data.
+
+    Without missing measurements: the steady-state filter's innovations and its ``S``.
+    With missing ones (NaN) a fixed gain running open loop through a gap has
+    innovations whose covariance after the gap is not ``S``, so the exact Kalman filter
+    of the same ``Q``, ``R`` is run instead (see :func:`standardised_innovations`) and
+    its standardised innovations, white with unit covariance when ``Q``, ``R`` are right,
+    are tested (NIS: their mean square per observed scalar, times ``p``). ``noise`` is
+    ``(Q, R)`` in model coordinates (default: recovered from ``gain``, whose DARE they
+    solve); the burn-in is that of the steady-state filter in both cases.
+    """
     u = np.zeros((*z.shape[:-1], model.n_inputs)) if inputs is None else inputs
     start = np.zeros(model.n_states) if x0 is None else x0
+    burn = burn_in_for(closed_loop_matrix(model, gain.filter_gain), z.shape[-2])
+    if np.isnan(z).any():
+        eps = standardised_innovations(model, z, gain, u, start, noise)
+        return whiteness(eps, np.eye(model.n_outputs), burn_in=burn)
     e = filtered_innovations(model, z, gain.filter_gain, u, start)
-    burn = burn_in_for(closed_loop_matrix(model, gain.filter_gain), e.shape[0])
     return whiteness(e, gain.innovation_covariance, burn_in=burn)
+
+
+#: The exact filter of :func:`standardised_innovations` is taken as steady once its prior
+#: covariance is within this fraction of the steady-state one (largest entry).
+STEADY_RTOL = 1e-10
+
+
+def standardised_innovations(
+    model: LinearModel,
+    z: FloatArray,
+    gain: SteadyStateGain,
+    u: FloatArray,
+    x0: FloatArray,
+    noise: tuple[FloatArray, FloatArray] | None = None,
+) -> FloatArray:
+    """Standardised innovations of the exact Kalman filter of ``(Q, R)`` on a log with gaps.
+
+    The filter starts from ``x0`` with the steady-state prior covariance of ``gain``,
+    predicts only through a missing step, and updates with the observed entries ``o``
+    of a partly observed one (their rows of ``H`` and ``R``). Each observed innovation
+    vector is whitened by the Cholesky factor of its own ``S_oo = H_o P H_o^T + R_oo``:
+    ``eps_o = chol(S_oo)^-1 e_o``, independent ``N(0, 1)`` scalars when ``(Q, R)`` are
+    the truth. NaN where the measurement is missing.
+
+    Where the prior covariance has returned to the steady state (to
+    :data:`STEADY_RTOL`) and no measurement is missing, the filter is the
+    steady-state one: that stretch runs through the fixed-gain kernel in one call,
+    so only the steps around gaps cost a step of Python.
+    """
+    if z.ndim != 2:
+        raise DimensionError(
+            f"the diagnostics of a log with missing measurements take one log (N, p), got "
+            f"shape {z.shape}."
+        )
+    F, H = model.F, model.H
+    P_bar = gain.prior_covariance
+    if noise is None:  # the DARE P = F P_post F^T + G Q G^T, S = H P H^T + R, solved back
+        Qx = P_bar - F @ gain.posterior_covariance @ F.T
+        R = gain.innovation_covariance - H @ P_bar @ H.T
+    else:
+        Qx = model.G @ noise[0] @ model.G.T
+        R = np.asarray(noise[1], dtype=np.float64)
+    Qx, R = 0.5 * (Qx + Qx.T), 0.5 * (R + R.T)
+    n_steps = z.shape[0]
+    observed = ~np.isnan(z)
+    gaps = np.flatnonzero(~observed.all(axis=1))
+    next_gap = np.append(gaps, n_steps)[np.searchsorted(gaps, np.arange(n_steps))]
+    kernel = SchurFilter(model, gain.filter_gain)
+    root_bar = np.linalg.cholesky(gain.innovation_covariance)
+    eps = np.full(z.shape, np.nan)
+    x, P = np.array(x0, dtype=np.float64), np.array(P_bar, dtype=np.float64)
+    size = float(np.abs(P_bar).max(initial=0.0))
+    steady, k = True, 0
+    B, D, eye = model.B, model.D, np.eye(model.n_states)
+    while k < n_steps:
+        if steady and k < next_gap[k]:  # a gap-free stretch from the steady state
+            stop = int(next_gap[k])
+            e, x = kernel.run(z[k:stop], u[k:stop], x)
+            eps[k:stop] = np.linalg.solve(root_bar, e.T).T
+            k = stop
+            continue
+        seen = observed[k]
+        if seen.any():
+            H_o = H[seen]
+            e_o = z[k, seen] - H_o @ x - D[seen] @ u[k]
+            PHt = P @ H_o.T
+            R_oo = R[np.ix_(seen, seen)]
+            S = H_o @ PHt + R_oo
+            root = np.linalg.cholesky(0.5 * (S + S.T))
+            eps[k, seen] = np.linalg.solve(root, e_o)
+            K = np.linalg.solve(S, PHt.T).T
+            x = x + K @ e_o
+            IKH = eye - K @ H_o
+            P = IKH @ P @ IKH.T + K @ R_oo @ K.T  # Joseph form: stays PSD
+        x = F @ x + B @ u[k]
+        P = F @ P @ F.T + Qx
+        P = 0.5 * (P + P.T)
+        steady = float(np.abs(P - P_bar).max(initial=0.0)) <= STEADY_RTOL * size
+        k += 1
+    return eps
 
 
 def _nis_upper(report: WhitenessReport) -> float:
     """Upper TEST_LEVEL limit of the mean NIS of a correct filter (chi-square)."""
+    if report.has_gaps:  # p times the mean over the observed scalars
+        p, values = report.autocorrelation.shape[-1], report.n_observed_values
+        return float(p * scipy.stats.chi2.isf(TEST_LEVEL / 2, values) / values)
     dof = report.n_samples * report.autocorrelation.shape[-1]
     return float(scipy.stats.chi2.isf(TEST_LEVEL / 2, dof) / report.n_samples)
 
@@ -199,8 +297,9 @@ def expected_tests(
     model: LinearModel,
     gain: SteadyStateGain,
     estimate: NoiseCovEstimate,
-    n_samples: int,
+    n_samples: float,
     n_lags: int,
+    nis_samples: float | None = None,
 ) -> Expected:
     """Mean and spread of the portmanteau statistic and the mean NIS of ``gain``'s
     innovations when the true ``(Q, R)`` is ``estimate`` plus an error with the
@@ -212,7 +311,10 @@ def expected_tests(
     ``dof + N (b^T M b + tr(M Sigma))`` (``b`` the lags of the estimate itself,
     nonzero when the filter was floored) and the mean NIS ``tr(S^-1 C_0) / p``
     ... a mean and a spread from the same linear map. Without a usable covariance
-    (NaN) the plain white-noise values are returned.
+    (NaN) the plain white-noise values are returned. With gaps ``n_samples`` is the
+    mean number of pairs per lag and ``nis_samples`` the observed values over ``p``
+    (the tested filter is then the exact one, to which the steady-state map is the
+    approximation of its gap-free stretches).
     """
     p = model.n_outputs
     S_inv = np.linalg.inv(gain.innovation_covariance)
@@ -227,15 +329,16 @@ def expected_tests(
     W = np.einsum("ab,jbc->jac", S_inv, centre[1:])  # S^-1 C_j
     bias = n_samples * float(np.einsum("jab,jba->", W, W))
     nis_mean = float(np.trace(S_inv @ centre[0]))
+    n_nis = n_samples if nis_samples is None else nis_samples
     if not np.all(np.isfinite(sigma)):
-        return Expected(dof + bias, np.sqrt(2.0 * dof), nis_mean, np.sqrt(2.0 * p / n_samples))
+        return Expected(dof + bias, np.sqrt(2.0 * dof), nis_mean, np.sqrt(2.0 * p / n_nis))
     V = np.einsum("ab,ijbc->ijac", S_inv, basis[:, 1:])  # S^-1 A_ij
     M = n_samples * np.einsum("ijab,ljba->il", V, V)
     MS = M @ sigma
     mean = dof + bias + float(np.trace(MS))
     var = 2.0 * dof + 2.0 * float(np.trace(MS @ MS))
     g = np.einsum("ab,iba->i", S_inv, basis[:, 0])
-    nis_var = 2.0 * p / n_samples + float(g @ sigma @ g)
+    nis_var = 2.0 * p / n_nis + float(g @ sigma @ g)
     return Expected(mean, float(np.sqrt(var)), nis_mean, float(np.sqrt(nis_var)))
 
 
@@ -303,14 +406,11 @@ def tuning_report(
     if z is not None:
         try:
             old = usable_filter(model, start[0], start[1], n_samples=n_samples)
-            before = diagnose(model, z, old.gain, inputs=inputs, x0=x0)
+            before = diagnose(model, z, old.gain, inputs=inputs, x0=x0, noise=(old.Q, old.R))
         except NoiseCovError:
             before = None
-        after = diagnose(model, z, usable.gain, inputs=inputs, x0=x0)
-    expected = None
-    if after is not None:
-        lags = after.autocorrelation.shape[0]
-        expected = expected_tests(model, usable.gain, estimate, after.n_samples, lags)
+        after = diagnose(model, z, usable.gain, inputs=inputs, x0=x0, noise=(usable.Q, usable.R))
+    expected = None if after is None else _expected_after(model, usable, estimate, after)
     _warn(usable, float(np.max(weak[1], initial=0.0)), after, expected)
     converged = getattr(estimate, "refinement_converged", None)
     diverged = np.any(getattr(estimate, "diverged", False))
@@ -331,6 +431,18 @@ def tuning_report(
         time_constant=usable.time_constant,
         model_Q=usable.Q,
     )
+
+
+def _expected_after(
+    model: LinearModel, usable: UsableFilter, estimate: NoiseCovEstimate, after: WhitenessReport
+) -> Expected:
+    """:func:`expected_tests` for the tuned filter's report (with gaps: its counts)."""
+    lags = after.autocorrelation.shape[0]
+    if not after.has_gaps:
+        return expected_tests(model, usable.gain, estimate, after.n_samples, lags)
+    pairs = float(np.mean(after.pair_counts[1:]))
+    nis = after.n_observed_values / model.n_outputs
+    return expected_tests(model, usable.gain, estimate, pairs, lags, nis)
 
 
 def _warn(
