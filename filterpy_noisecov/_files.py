@@ -13,8 +13,9 @@ so the readers
 * stream CSV files line by line, with one fixed number of columns;
 * accept only real numbers (int or float arrays): complex, boolean, text,
   structured and date arrays are refused; infinite values are refused
-  everywhere, NaN is refused in models but passed on unchanged in data (the
-  estimators decide what a NaN sample means).
+  everywhere, NaN is refused in models and in known inputs but passed on
+  unchanged in measurements, as is an empty CSV output field (a missing
+  sample: the estimators decide whether they take gaps).
 
 Every problem raises one :class:`FileFormatError` whose one-line message names the
 file, the key or position, what was expected and what was found, and the fix.
@@ -334,7 +335,13 @@ def read_data(path: str | Path, model: LinearModel) -> tuple[FloatArray, FloatAr
 
         * ``.csv``: UTF-8 text (a byte-order mark is ignored), one sample per line,
           fields separated by commas: the model's output columns, then its known-input
-          columns. Blank lines are skipped. The first non-blank line is a header, and
+          columns. An empty output field, or ``nan``, is a missing measurement (NaN);
+          an empty input field is an error (known inputs cannot be missing). Blank
+          lines are skipped, except in a one-column file, where a blank line after the
+          first non-blank line (header or data) and before the last is its empty
+          field: a missing sample (never dropped, which would shift the rest of the
+          log in time; write ``nan`` for missing samples at the very end). The first
+          non-blank line is a header, and
           skipped, only when none of its fields looks like a number (none parses as a
           float, e.g. ``nan`` or ``inf``, and none starts with a digit, a sign or a
           point): ``z0,u0`` is a header, ``0x10`` or ``z0,1.0`` is an error. Every
@@ -349,7 +356,9 @@ def read_data(path: str | Path, model: LinearModel) -> tuple[FloatArray, FloatAr
         NPY/NPZ arrays must be int or float (never object, pickled, complex,
         boolean, text or structured) and at most :data:`MAX_DATA_BYTES` as float64;
         a CSV file is at most :data:`MAX_DATA_BYTES` long. Infinite values (also
-        ``1e400``, which overflows) are refused; NaN is passed on unchanged.
+        ``1e400``, which overflows) are refused; NaN (missing) is passed on
+        unchanged, and the estimator decides whether it takes gaps
+        (``--method mle`` does).
     model : LinearModel
         The model the data belong to (its numbers of outputs and inputs).
 
@@ -401,6 +410,13 @@ def read_data(path: str | Path, model: LinearModel) -> tuple[FloatArray, FloatAr
     if u is not None:
         _check_series(u, "u", model.n_inputs, "known inputs (columns of B/D)", p)
         _check_same_samples(z, u, p)
+        gaps = np.isnan(u)
+        if gaps.any():
+            raise FileFormatError(
+                f"{p}: {_first_position('u', gaps)} is NaN ({int(np.count_nonzero(gaps))} NaN "
+                "in 'u'); known inputs cannot be missing (only the outputs 'z' can): save the "
+                "inputs' values."
+            )
     return z, u
 
 
@@ -485,9 +501,19 @@ class _CsvLayout:
                 "input column(s)); every line must have these columns, separated by commas."
             )
         try:
-            row = [float(field) for field in fields]
+            row = [
+                math.nan if column < self.n_outputs and not field.strip() else float(field)
+                for column, field in enumerate(fields)
+            ]
         except ValueError:
             raise self._not_a_number(number, fields, first) from None
+        gap = next((i for i in range(self.n_outputs, self.width) if math.isnan(row[i])), None)
+        if gap is not None:
+            raise FileFormatError(
+                f"{self.path}: line {number}, column {gap + 1}: {short_repr(fields[gap].strip())} "
+                "is a missing value in an input column; known inputs cannot be missing (only "
+                "the output columns can): write the input's value."
+            )
         if any(map(math.isinf, row)):
             column = next(i for i, x in enumerate(row) if math.isinf(x))
             raise FileFormatError(
@@ -504,7 +530,10 @@ class _CsvLayout:
         token = fields[column].strip()
         where = f"{self.path}: line {number}, column {column + 1}"
         if not token:
-            return FileFormatError(f"{where} is empty; every field must be a number.")
+            return FileFormatError(
+                f"{where} is empty; known inputs cannot be missing (an empty output field is a "
+                "missing measurement, an input needs a number): write the input's value."
+            )
         hint = (
             " (the first line is skipped as a header only when none of its fields looks "
             "like a number)"
@@ -527,10 +556,14 @@ def _read_csv(p: Path, size: int, n_outputs: int, n_inputs: int) -> FloatArray:
         with p.open(encoding="utf-8-sig") as handle:  # -sig: spreadsheets write a BOM
             lines = _nonblank_lines(handle)
             first = next(lines, None)
+            previous = None if first is None else first[0]  # header or data line
             if first is not None and not _is_header(layout.fields(first[1])):
                 values.extend(layout.row(*first, first=True))
             for number, text in lines:
+                if layout.width == 1 and previous is not None:  # blank lines: empty fields
+                    values.extend([math.nan] * (number - previous - 1))
                 values.extend(layout.row(number, text, first=False))
+                previous = number
                 if 8 * len(values) > MAX_DATA_BYTES:
                     raise FileFormatError(
                         f"{p} holds more than {len(values)} values by line {number}: "
@@ -556,7 +589,10 @@ def _nonblank_lines(handle: IO[str]) -> Iterator[tuple[int, str]]:
 
 
 def _is_header(fields: list[str]) -> bool:
-    """A header line: none of its fields looks like a number."""
+    """A header line: none of its fields looks like a number, and not all are empty (a line
+    of empty fields is a sample whose measurements are all missing)."""
+    if not any(field.strip() for field in fields):
+        return False
     return not any(_NUMBER_START.match(field.strip()) or _is_float(field) for field in fields)
 
 

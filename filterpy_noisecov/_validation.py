@@ -8,6 +8,7 @@ received value, and how to fix it.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -49,9 +50,12 @@ def as_float_array(
 
     Refused with a message naming ``name``: None, text, mappings, ragged
     nesting, booleans, complex numbers (never silently made real), objects such
-    as None inside a list, and numpy masked arrays with masked entries (missing
-    samples are not supported yet; an unmasked masked array is used as is).
-    With ``allow_missing``, masked entries and None become NaN (missing) instead.
+    as None inside a list, and numpy masked arrays with masked entries (also as
+    the items of a list; an unmasked masked array is used as is).
+    With ``allow_missing``, masked entries and None become NaN (missing) instead,
+    and so does a whole step of a list that is None (or a scalar NaN) among
+    steps that are vectors or ``(p, 1)`` columns: a log ``[z0, None, z2]``
+    becomes ``[z0, NaN, z2]``. A missing value is never replaced by a number.
     """
     if value is None:
         raise DimensionError(f"{name} is None; expected a numeric array.")
@@ -62,6 +66,8 @@ def as_float_array(
         )
     if isinstance(value, np.ma.MaskedArray):
         value = _unmasked(value, name, allow_missing)
+    elif isinstance(value, (list, tuple)):
+        value = _steps_filled(value, name, allow_missing)
     try:
         raw = np.asarray(value)
     except (TypeError, ValueError) as exc:
@@ -80,14 +86,53 @@ def as_float_array(
     except (TypeError, ValueError) as exc:
         raise DimensionError(
             f"{name} could not be converted to a float array ({exc}); pass a numeric array "
-            "(missing values such as None are not supported yet)."
+            "(numbers only; mark a missing value as NaN)."
         ) from exc
     if kind == "O" and not allow_missing and np.any(np.isnan(array)) and _holds_none(raw):
         raise DataError(
-            f"{name} contains None (a missing value); missing samples are not supported yet: "
-            "estimate on a gap-free stretch of the log."
+            f"{name} contains None (a missing value); missing samples are not supported yet "
+            "here: estimate with method='mle', which takes them, or on a gap-free stretch of "
+            "the log."
         )
     return array
+
+
+def _steps_filled(items: list[object] | tuple[object, ...], name: str, allow_missing: bool) -> Any:
+    """A list of steps with its masked items read (masks kept, never their hidden data) and,
+    with ``allow_missing``, each missing step (None, or a scalar NaN among vector steps) as
+    NaN shaped like the other steps."""
+    masked = [k for k, item in enumerate(items) if isinstance(item, np.ma.MaskedArray)]
+    missing = [k for k, item in enumerate(items) if item is None]
+    if not masked and not missing:
+        return items
+    if missing and not allow_missing and len(missing) < len(items):
+        raise DataError(
+            f"{name}[{missing[0]}] is None (a missing step; {len(missing)} in all); missing "
+            "samples are not supported yet here: for measurements, estimate with method='mle', "
+            f"which takes them, or on a gap-free stretch of the log, e.g. {name}[:{missing[0]}]."
+        )
+    out: list[Any] = list(items)
+    for k in masked:
+        out[k] = _unmasked(out[k], f"{name}[{k}]", allow_missing)
+    shapes = set()
+    for item in out:
+        if item is not None and not _is_scalar_nan(item):
+            try:
+                shapes.add(np.shape(item))
+            except ValueError:  # a ragged step: np.asarray names the problem below
+                return out
+    if len(shapes) != 1 or () in shapes:
+        return out  # all missing, ragged, or scalar steps (numpy turns None into NaN itself)
+    filler = np.full(shapes.pop(), np.nan)
+    if allow_missing:
+        missing = [k for k, item in enumerate(out) if item is None or _is_scalar_nan(item)]
+    for k in missing:
+        out[k] = filler
+    return out
+
+
+def _is_scalar_nan(item: object) -> bool:
+    return isinstance(item, (float, np.floating)) and bool(np.isnan(item))
 
 
 def _unmasked(value: np.ma.MaskedArray, name: str, allow_missing: bool) -> np.ndarray:
@@ -99,8 +144,8 @@ def _unmasked(value: np.ma.MaskedArray, name: str, allow_missing: bool) -> np.nd
         first = tuple(int(i) for i in np.argwhere(mask)[0])
         raise DataError(
             f"{name} is a masked array with {int(mask.sum())} masked entries (first at index "
-            f"{first}); masked (missing) samples are not supported yet: estimate on an "
-            "unmasked stretch of the log."
+            f"{first}); masked (missing) samples are not supported yet here: estimate with "
+            "method='mle', which takes them, or on an unmasked stretch of the log."
         )
     return np.asarray(np.ma.getdata(value))
 
@@ -220,9 +265,11 @@ def as_time_series(
     """Return measurements/inputs as ``(n_samples, c)`` or ``(n_runs, n_samples, c)``.
 
     A 1-D array is accepted as ``(n_samples, 1)`` only when ``n_channels == 1``.
-    Non-finite values are refused because missing samples are not supported,
-    except with ``allow_missing``: then NaN, None and masked entries are missing
-    samples (NaN in the result) and only infinities are refused.
+    Non-finite values are refused (the caller cannot use missing samples),
+    except with ``allow_missing``: then NaN, None and masked entries (and None
+    steps of a list of columns) are missing samples, NaN in the result, and
+    only infinities are refused. Inputs (``channel_name="n_inputs"``) are
+    never missing.
     A float64 array is not copied: the result is a read-only view of it.
     """
     array = as_float_array(value, name, copy=False, allow_missing=allow_missing)
@@ -241,21 +288,38 @@ def as_time_series(
     if array.shape[-2] == 0:
         raise DataError(f"{name} holds 0 samples; pass a log.")
     if allow_missing:
-        if np.isinf(array).any():
-            raise DataError(
-                f"{name} contains {int(np.count_nonzero(np.isinf(array)))} infinite value(s); "
-                "mark a missing sample as NaN (or None, or masked), not as infinity."
-            )
+        if any(np.isinf(b).any() for b in _time_blocks(array.reshape(-1, *array.shape[-2:]))):
+            raise _non_finite_error(array, name, channel_name)
         return array
     if not all(np.isfinite(b).all() for b in _time_blocks(array.reshape(-1, *array.shape[-2:]))):
-        flat_time = np.nonzero(~np.all(np.isfinite(array), axis=-1).reshape(-1, array.shape[-2]))
-        first = int(flat_time[1].min())
-        raise DataError(
-            f"{name} contains {int(np.count_nonzero(~np.isfinite(array)))} NaN or infinite "
-            f"value(s) (first at sample {first}); missing samples are not supported yet: "
-            "estimate on a gap-free stretch of the log."
-        )
+        raise _non_finite_error(array, name, channel_name)
     return array
+
+
+def _non_finite_error(array: FloatArray, name: str, channel_name: str) -> DataError:
+    """The refusal of NaN (missing) or infinite samples where they cannot be used."""
+    n_inf = int(np.count_nonzero(np.isinf(array)))
+    n_nan = int(np.count_nonzero(np.isnan(array)))
+    bad = np.isinf(array) if n_inf else np.isnan(array)
+    first = int(np.nonzero(np.any(bad, axis=-1).reshape(-1, array.shape[-2]))[1].min())
+    if n_inf:
+        also = f" (and {n_nan} NaN)" if n_nan else ""
+        return DataError(
+            f"{name} contains {n_inf} infinite value(s){also} (first at sample {first}); "
+            "samples must be finite: mark a missing sample as NaN (or None, or masked), not "
+            "as infinity."
+        )
+    if channel_name == "n_inputs":
+        return DataError(
+            f"{name} contains {n_nan} NaN or missing value(s) (first at sample {first}); known "
+            "inputs cannot be missing (only measurements can): fill them in, e.g. with the "
+            "commanded value, or estimate on a stretch where they are known."
+        )
+    return DataError(
+        f"{name} contains {n_nan} NaN value(s) (missing samples; first at sample {first}); "
+        "missing samples are not supported yet here: estimate with method='mle', which takes "
+        "them, or on a gap-free stretch of the log."
+    )
 
 
 def _is_column_log(value: object, shape: tuple[int, ...], n_channels: int) -> bool:
@@ -265,8 +329,12 @@ def _is_column_log(value: object, shape: tuple[int, ...], n_channels: int) -> bo
 
 
 def batch_size(value: ArrayLike, n_channels: int) -> int | None:
-    """How many runs :func:`as_time_series` reads from ``value`` (None: one log), no copy."""
-    shape = np.shape(value)
+    """How many runs :func:`as_time_series` reads from ``value`` (None: one log), no copy
+    (except for a list with missing steps, which is read once to find its shape)."""
+    try:
+        shape = np.shape(value)
+    except ValueError:  # e.g. a list of (p, 1) columns with None steps
+        shape = as_float_array(value, "measurements", allow_missing=True).shape
     if len(shape) != 3 or _is_column_log(value, shape, n_channels):
         return None
     return int(shape[0])

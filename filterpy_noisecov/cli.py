@@ -171,6 +171,7 @@ def _estimate_command(args: argparse.Namespace) -> int:
 
     flags = {f.name for m in methods() for f in dataclasses.fields(get(m).options)}
     options = {k: v for k, v in vars(args).items() if k in flags}
+    z = None
     try:
         model, extras = read_model(args.model)
         z, u = read_data(args.data, model)
@@ -206,9 +207,41 @@ def _estimate_command(args: argparse.Namespace) -> int:
                 vocabulary=Vocabulary(**CLI_VOCABULARY_TEXT),
             )
     except NoiseCovError as exc:
-        print(f"noisecov: {exc}", file=sys.stderr)
+        hint = ""
+        if z is not None and np.isnan(z).any() and "missing" in str(exc):
+            hint = f" (the data file has {int(np.isnan(z).sum())} missing value(s); --method mle)"
+        print(f"noisecov: {exc}{hint}", file=sys.stderr)
         return 2
-    return _emit(est.summary(), est.to_dict(), args.json)
+    text, payload = est.summary(), est.to_dict()
+    observed = _observed_line(z)
+    if observed is not None:  # only with gaps: gap-free output stays as it was
+        text = observed[0] + "\n" + text
+        payload = {**payload, "data": observed[1]}
+    return _emit(text, payload, args.json)
+
+
+def _observed_line(z: Any) -> tuple[str, dict[str, int]] | None:
+    """With missing measurements (NaN): a line and a JSON entry counting what was observed."""
+    import numpy as np
+
+    missing = np.isnan(z)
+    if not missing.any():
+        return None
+    counts = {
+        "n_samples": int(z.shape[-2]),
+        "n_outputs": int(z.shape[-1]),
+        "n_values": int(z.size),
+        "n_observed": int(z.size - missing.sum()),
+        "n_missing": int(missing.sum()),
+        "n_samples_fully_missing": int(np.all(missing, axis=-1).sum()),
+    }
+    runs = f" in {z.shape[0]} runs" if z.ndim == 3 else ""
+    text = (
+        f"data: {counts['n_observed']} of {counts['n_values']} measured values observed "
+        f"({counts['n_missing']} missing; {counts['n_samples_fully_missing']} of "
+        f"{z.size // z.shape[-1]} samples missing entirely{runs})"
+    )
+    return text, counts
 
 
 def _progress_bar(done: int, total: int, label: str) -> None:

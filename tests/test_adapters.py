@@ -25,6 +25,7 @@ from filterpy_noisecov import (
     tune,
     tune_from_innovations,
 )
+from filterpy_noisecov.adapters.filterpy import as_measurement_log
 from filterpy_noisecov.diagnostics import whiteness
 
 from .helpers import expect_warnings
@@ -138,9 +139,10 @@ def test_measurement_formats_and_saver(two_state_logs):
     b = tune(kf, columns).estimate
     assert np.allclose(a.Q, b.Q) and np.allclose(a.R, b.R)
 
-    columns[17] = None
-    with pytest.raises(DataError, match=r"zs\[17\] is None \(a missing measurement\).*zs\[:17\]"):
-        tune(kf, columns)
+    columns[17] = None  # a missing step reads as NaN (the method decides), never as a number
+    expected = z[:3000].copy()
+    expected[17] = np.nan
+    np.testing.assert_array_equal(as_measurement_log(columns, 2), expected)
 
 
 def test_a_saver_starts_the_log_at_its_first_prior():
@@ -269,8 +271,10 @@ def test_measurement_errors(two_state_logs):
     ):
         tune(kf, np.ones((1000, 3)))
     bad = z[:1000].copy()
-    bad[5, 1] = np.nan
-    with pytest.raises(DataError, match=r"first at step 5\); missing steps are not supported yet"):
+    bad[5, 1] = np.inf  # NaN is a missing value, an infinity an error
+    with pytest.raises(
+        DataError, match=r"first at step 5\); values must be finite: mark a missing"
+    ):
         tune(kf, bad)
     with pytest.raises(DimensionError, match=r"us was given but kf.B is None"):
         tune(kf, z[:1000], us=np.ones((1000, 1)))

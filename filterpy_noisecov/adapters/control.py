@@ -31,7 +31,7 @@ from .._model import (
 from .._result import NoiseCovEstimate, freeze_arrays
 from .._tuning import TuningReport
 from .._validation import as_covariance, as_float_array
-from ..exceptions import DimensionError, ModelError
+from ..exceptions import DataError, DimensionError, ModelError
 from ._common import TuningJob
 
 __all__ = [
@@ -282,15 +282,19 @@ def _as_response(
     """One log of outputs ``(N, p)`` (and the given inputs), from arrays or a TimeResponseData."""
     u = None if inputs is None else as_float_array(inputs, "inputs")
     if hasattr(outputs, "outputs") and hasattr(outputs, "time"):
-        y = np.atleast_2d(as_float_array(outputs.outputs, "outputs.outputs")).T
+        y = np.atleast_2d(as_float_array(outputs.outputs, "outputs.outputs", allow_missing=True)).T
+        _refuse_infinite(y, "outputs.outputs")
         if u is None and getattr(outputs, "inputs", None) is not None:
             u = np.atleast_2d(as_float_array(outputs.inputs, "outputs.inputs")).T
             if u.shape[1] != n_in:
                 u = None
         return y, u
-    y = as_float_array(outputs, "outputs")
+    y = as_float_array(outputs, "outputs", allow_missing=True)  # NaN, None, masked: missing
+    _refuse_infinite(y, "outputs")
     if y.ndim == 1 and n_out == 1:
         y = y[:, None]  # a SISO log as a plain vector
+    if y.ndim == 3 and y.shape[1:] == (n_out, 1):
+        y = y[:, :, 0]  # a list of (p, 1) columns
     if y.ndim != 2:
         raise DimensionError(
             f"outputs has shape {y.shape} but should be one log (n_samples, {n_out}); for a "
@@ -299,6 +303,17 @@ def _as_response(
             "per run."
         )
     return y, u
+
+
+def _refuse_infinite(y: FloatArray, name: str) -> None:
+    """Infinite outputs are refused (a missing sample is NaN, None or masked)."""
+    infinite = np.isinf(y)
+    if infinite.any():
+        raise DataError(
+            f"{name} contains {int(infinite.sum())} infinite value(s) (first at index "
+            f"{tuple(int(i) for i in np.argwhere(infinite)[0])}); outputs must be finite: mark "
+            "a missing sample as NaN (or None, or masked), not as infinity."
+        )
 
 
 def estimate_statespace(
@@ -325,7 +340,9 @@ def estimate_statespace(
     outputs : (N, p) array_like or control.TimeResponseData
         Measured outputs, time-first (a ``TimeResponseData`` is transposed;
         its ``inputs`` are used as known inputs when ``inputs`` is None and
-        there are known inputs).
+        there are known inputs). NaN, ``None`` or masked entries are missing
+        samples, passed on to the method (``method="mle"`` takes them); known
+        inputs cannot be missing.
     inputs : (N, m_u) or (N, m) array_like, optional
         Known inputs: either just the control inputs, or all system inputs
         (the disturbance columns are then ignored).

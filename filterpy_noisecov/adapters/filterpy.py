@@ -206,13 +206,22 @@ def model_from_filter(kf: Any, q_structure: QStructure | StructureSpec = "full")
     return FilterModel(model, NoiseStructure(Q=q_structure), np.eye(dim_x), False)
 
 
-def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
-    """``(N, dim)`` array from an array, a list of ``(dim, 1)`` columns or a filterpy ``Saver``."""
-    if hasattr(zs, "z") and not isinstance(zs, np.ndarray):
-        zs = zs.z  # a filterpy Saver
+def as_measurement_log(
+    zs: Any, dim: int, name: str = "zs", *, allow_missing: bool = True
+) -> FloatArray:
+    """``(N, dim)`` array from an array, a list of ``(dim, 1)`` columns or a filterpy ``Saver``.
+
+    Missing measurements become NaN, whatever their form: a NaN row or entry, a
+    masked entry, a ``None`` step of a list, a Saver step whose ``z`` is ``None``
+    (filterpy's ``update(None)`` stores ``[[None], ...]``) or an entry ``None``
+    of a column. Infinite values are refused. With ``allow_missing=False``
+    (control inputs) any missing value is refused, naming the first step.
+    """
+    if _is_saver(zs):
+        zs = zs.z
         name = f"{name}.z"
     if isinstance(zs, np.ndarray) and zs.dtype != object:
-        arr = as_float_array(zs, name)
+        arr = as_float_array(zs, name, allow_missing=True)
     else:
         arr = _rows(zs, dim, name)
     given = arr.shape
@@ -226,31 +235,46 @@ def as_measurement_log(zs: Any, dim: int, name: str = "zs") -> FloatArray:
             f"({dim}, 1) columns); for a batch of logs call estimate(model, {name}, ...) with "
             "model = model_from_filter(kf).model: one estimate per run."
         )
-    if not np.all(np.isfinite(arr)):
-        k = int(np.nonzero(~np.all(np.isfinite(arr), axis=1))[0][0])
+    if arr.shape[0] == 0:
+        raise DataError(f"{name} holds 0 steps; pass the log of at least one step.")
+    infinite = np.isinf(arr)
+    if infinite.any():
+        k = int(np.nonzero(infinite.any(axis=1))[0][0])
         raise DataError(
-            f"{name} has NaN or infinite values (first at step {k}); missing steps are not "
-            "supported yet."
+            f"{name} has {int(infinite.sum())} infinite value(s) (first at step {k}); values "
+            "must be finite: mark a missing measurement as NaN or None, not as infinity."
+        )
+    missing = np.isnan(arr)
+    if not allow_missing and missing.any():
+        k = int(np.nonzero(missing.any(axis=1))[0][0])
+        raise DataError(
+            f"{name} is missing {int(missing.sum())} value(s) (first at step {k}); control "
+            f"inputs cannot be missing (only measurements can): give every step's input, e.g. "
+            f"the commanded value, or tune on a stretch where they are known ({name}[:{k}])."
         )
     return arr
 
 
 def _rows(items: Any, dim: int, name: str) -> FloatArray:
-    """A list of measurements (columns, rows, scalars) as an ``(N, dim)`` float array."""
+    """A list of measurements (columns, rows, scalars; None for a missing step) as an
+    ``(N, dim)`` float array, NaN where a step or an entry is missing."""
     if isinstance(items, (str, bytes, dict)) or not hasattr(items, "__iter__"):
-        return as_float_array(items, name)
+        return as_float_array(items, name, allow_missing=True)
     rows = []
     for k, item in enumerate(items):
         if item is None:
-            raise DataError(
-                f"{name}[{k}] is None (a missing measurement); missing steps are not supported "
-                f"yet: tune on a gap-free stretch, e.g. {name}[:{k}]."
+            rows.append(np.full(dim, np.nan))
+            continue
+        row = as_float_array(item, f"{name}[{k}]", allow_missing=True).reshape(-1)
+        if row.size != dim:
+            raise DimensionError(
+                f"{name}[{k}] has {row.size} value(s) (shape {np.shape(item)}) but each "
+                f"measurement needs {dim} (a ({dim}, 1) column, a row of {dim}, or None for a "
+                "missing step)."
             )
-        rows.append(as_float_array(item, f"{name}[{k}]").reshape(-1))
+        rows.append(row)
     if not rows:
         return np.zeros((0, dim))
-    if len({r.size for r in rows}) > 1:
-        raise DimensionError(f"{name} mixes measurements of different sizes; each needs {dim}.")
     return np.array(rows, dtype=np.float64)
 
 
@@ -262,7 +286,11 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
     """Prior ``x[0|-1]``, ``P[0|-1]`` of the log's first measurement.
 
     A filterpy ``Saver`` is filled by running the filter, which leaves ``kf.x``
-    at the *last* state; the start of the log is the Saver's first prior.
+    at the *last* state; the start of the log is the Saver's first prior. When
+    the first measurement is missing, the filter's saved ``x[0]``, ``P[0]`` are
+    that prior (``update(None)`` leaves the prior as it is), and they are also
+    right for a record saved before any ``predict`` (``Saver(kf, save_current=True)``,
+    whose ``x_prior[0]`` is whatever the filter held then, not its start).
     """
     dim_x = _dims(kf)[0]
     if not _is_saver(zs):
@@ -274,27 +302,78 @@ def _start_of_log(kf: Any, zs: Any) -> tuple[FloatArray, FloatArray]:
                 f"dim_x = {dim_x}: expected ({dim_x}, 1) and ({dim_x}, {dim_x})."
             )
         return x0, P0
-    x_prior = getattr(zs, "x_prior", None)
-    if x_prior is None or len(x_prior) == 0:  # a list, or an array after saver.to_array()
+    first, x_name, P_name = _first_prior(zs)
+    if first is None:
         raise DataError(
             "zs is a Saver without the filter's priors (x_prior): a Saver filled by running the "
             "filter leaves kf.x at the final state, so the start of the log is unknown; save "
             "with Saver(kf) around the filter that produced the log, or pass the measurements "
             "(np.array(saver.z)) with a filter whose x and P are the prior of the first one."
         )
-    x0 = as_float_array(x_prior[0], "zs.x_prior[0]").reshape(-1)
+    if first[0] is None:
+        raise DataError(
+            f"zs.{x_name}[0] is None: the Saver has no prior for its first step; save with "
+            "Saver(kf) around the filter's predict/update loop (its priors are what the "
+            "log starts from)."
+        )
+    x0 = as_float_array(first[0], f"zs.{x_name}[0]").reshape(-1)
     if x0.shape != (dim_x,):
-        raise DimensionError(f"zs.x_prior[0] has {x0.size} entries but the filter has {dim_x}.")
-    P_prior = getattr(zs, "P_prior", None)
-    if P_prior is not None and len(P_prior) > 0:
-        P0 = as_float_array(P_prior[0], "zs.P_prior[0]")
+        raise DimensionError(f"zs.{x_name}[0] has {x0.size} entries but the filter has {dim_x}.")
+    if first[1] is not None:
+        P0 = as_float_array(first[1], f"zs.{P_name}[0]")
     else:
         P0 = as_float_array(kf.P, "kf.P")
     return x0, P0
 
 
+def _first_prior(saver: Any) -> tuple[tuple[Any, Any] | None, str, str]:
+    """The Saver's record of the first prior (``x``, ``P`` or None) and the names it has."""
+    x_prior, P_prior = getattr(saver, "x_prior", None), getattr(saver, "P_prior", None)
+    xs, Ps = getattr(saver, "x", None), getattr(saver, "P", None)
+    z = getattr(saver, "z", None)
+    first_missing = z is not None and len(z) > 0 and _missing_step(z[0])
+    if first_missing and xs is not None and len(xs) > 0:  # the prior, kept by update(None)
+        return (xs[0], Ps[0] if Ps is not None and len(Ps) > 0 else None), "x", "P"
+    if x_prior is None or len(x_prior) == 0:  # a list, or an array after saver.to_array()
+        return None, "x_prior", "P_prior"
+    P = P_prior[0] if P_prior is not None and len(P_prior) > 0 else None
+    return (x_prior[0], P), "x_prior", "P_prior"
+
+
+def _missing_step(z: Any) -> bool:
+    """A step whose measurement is missing entirely (None, or only None/NaN entries)."""
+    if z is None:
+        return True
+    try:
+        values = np.array(z, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return bool(values.size) and bool(np.isnan(values).all())
+
+
 def _is_saver(zs: Any) -> bool:
     return hasattr(zs, "z") and not isinstance(zs, np.ndarray)
+
+
+def _refuse_skipped_updates(saver: Any, dim: int) -> None:
+    """A Saver's ``y`` is no innovation where the filter skipped the update: refused.
+
+    filterpy's ``update(None)`` records ``y = 0`` (a missing innovation would silently
+    become zero), and the filter then runs open loop, so the innovations after the gap do
+    not have the fixed-gain autocovariances the correlation method fits.
+    """
+    z = as_measurement_log(saver, dim, "innovations")
+    skipped = np.isnan(z).any(axis=1)
+    if skipped.any():
+        k = int(np.flatnonzero(skipped)[0])
+        raise DataError(
+            f"innovations is a Saver whose filter skipped {int(skipped.sum())} update(s) "
+            f"(first at step {k}: innovations.z[{k}] is missing); filterpy records y = 0 there, "
+            "which is not an innovation, and the fixed-gain filter runs open loop through the "
+            "gap, so its innovations no longer have the autocovariances the correlation "
+            "method fits: tune from the measurements instead, tune(kf, saver, method='mle') "
+            "(which takes missing steps), or pass the innovations of a gap-free stretch."
+        )
 
 
 def _filter_candidates(
@@ -361,7 +440,11 @@ def tune(
     zs : (N, dim_z) array, list of (dim_z, 1) columns, or filterpy Saver
         Measurements, one per ``predict``/``update`` cycle, starting at the
         filter's current prior ``kf.x`` (for a Saver: at its first saved prior
-        ``x_prior[0]``, ``P_prior[0]``).
+        ``x_prior[0]``, ``P_prior[0]``). Missing measurements are NaN (a row, or
+        single entries), masked, ``None`` steps, or the steps a Saver recorded
+        after ``update(None)``; a method that cannot take them says so
+        (``method="mle"`` does). The diagnostics of a log with gaps use the
+        exact Kalman filter of each Q, R (see :func:`filterpy_noisecov._tuning.diagnose`).
     us : (N, dim_u) array_like or list, optional
         Control inputs (``predict(u)``), required when ``kf.B`` is set.
     method : str, default "cm"
@@ -414,7 +497,7 @@ def tune(
             )
         if not model.n_inputs:
             raise DimensionError("us was given but kf.B is None; set kf.B or drop us.")
-        u = as_measurement_log(us, model.n_inputs, "us")
+        u = as_measurement_log(us, model.n_inputs, "us", allow_missing=False)
         if u.shape[0] != z.shape[0]:
             raise DimensionError(f"us has {u.shape[0]} steps but zs has {z.shape[0]}.")
     Q_old = _matrix_attr(kf, "Q", (model.n_states, model.n_states))
@@ -492,6 +575,11 @@ def tune_from_innovations(
     kf : filterpy.kalman.KalmanFilter
         Supplies F, H and the structure; never modified.
     innovations : (N, dim_z) array, list of columns, or a Saver (its ``y``)
+        NaN (or None, masked) marks a lost innovation record, passed on to the
+        autocovariance estimate (which decides whether it can use it). A Saver
+        whose filter skipped updates (``update(None)``) is refused: filterpy
+        records ``y = 0`` there and the fixed-gain filter runs open loop, so
+        tune from the measurements (``tune(kf, saver, method="mle")``).
     filter_gain : (dim_x, dim_z) array_like, optional
         The filter-form gain that produced the innovations (default ``kf.K``).
     q_structure, r_structure
@@ -522,7 +610,10 @@ def tune_from_innovations(
     """
     fm = model_from_filter(kf, q_structure)
     model = fm.model
-    source = innovations.y if _is_saver(innovations) and hasattr(innovations, "y") else innovations
+    source = innovations
+    if _is_saver(innovations) and hasattr(innovations, "y"):
+        _refuse_skipped_updates(innovations, model.n_outputs)
+        source = innovations.y
     e = as_measurement_log(source, model.n_outputs, "innovations")
     L = as_float_array(kf.K if filter_gain is None else filter_gain, "filter_gain")
     lags = default_n_lags(model) if n_lags is None else n_lags
