@@ -354,10 +354,15 @@ def check_informative(z: FloatArray, name: str) -> None:
 
     A constant channel carries no noise to estimate: its estimate would be
     zero noise, and a filter built on it would trust a dead sensor fully.
+    Missing samples (NaN) are left out: a channel constant over its observed
+    samples is refused, and so is one that is never observed.
     """
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
     if lead.shape[1] < 2:
         return  # one sample: too short, which the estimators say in their own terms
+    if any(np.isnan(b).any() for b in _time_blocks(lead)):
+        _check_informative_with_gaps(lead, name, z.ndim == 3)
+        return
     constant = lead[:, 1] == lead[:, 0]  # (runs, channels); a working sensor differs at once
     suspects = _time_blocks(lead) if constant.any() else []  # the rest only if needed
     for block in suspects:
@@ -372,6 +377,34 @@ def check_informative(z: FloatArray, name: str) -> None:
             f"{z.shape[-2]} samples{where}: a dead or saturated sensor carries no noise to "
             "estimate; drop that output (its row of H) or use a log where it works."
         )
+
+
+def _check_informative_with_gaps(lead: FloatArray, name: str, batched: bool) -> None:
+    """:func:`check_informative` over the observed samples of ``(runs, N, p)`` data."""
+    shape = (lead.shape[0], lead.shape[2])
+    low, high = np.full(shape, np.inf), np.full(shape, -np.inf)
+    seen = np.zeros(shape, dtype=np.int64)
+    for block in _time_blocks(lead):
+        observed = ~np.isnan(block)
+        seen += observed.sum(axis=1)
+        low = np.minimum(low, np.where(observed, block, np.inf).min(axis=1))
+        high = np.maximum(high, np.where(observed, block, -np.inf).max(axis=1))
+    for bad, problem in (
+        (seen == 0, "has no observed sample (all {n} are missing)"),
+        (
+            (seen >= 2) & (low == high),
+            "is constant ({value:g}) over all its {seen} observed samples",
+        ),
+    ):
+        if bad.any():
+            run, channel = (int(i) for i in np.argwhere(bad)[0])
+            where = f" in run {run}" if batched else ""
+            text = problem.format(n=lead.shape[1], value=low[run, channel], seen=seen[run, channel])
+            raise DataError(
+                f"output {channel} of {name} {text}{where}: a dead, saturated or missing sensor "
+                "carries no noise to estimate; drop that output (its row of H) or use a log "
+                "where it works."
+            )
 
 
 #: Data whose RMS lies inside [1 / DATA_RANGE, DATA_RANGE] are used as they are.

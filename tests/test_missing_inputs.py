@@ -25,7 +25,12 @@ from filterpy_noisecov import (
     tune_from_innovations,
 )
 from filterpy_noisecov._files import read_data
-from filterpy_noisecov._validation import as_float_array, as_time_series, batch_size
+from filterpy_noisecov._validation import (
+    as_float_array,
+    as_time_series,
+    batch_size,
+    check_informative,
+)
 from filterpy_noisecov.adapters.control import model_from_statespace
 from filterpy_noisecov.adapters.filterpy import _start_of_log, as_measurement_log
 from filterpy_noisecov.cli import main
@@ -379,3 +384,20 @@ def test_a_partly_observed_vector_through_tune_reaches_the_method(partial_log):
         unregister("_record")
     for got in seen:
         np.testing.assert_array_equal(got, partial_log)
+
+
+def test_a_dead_sensor_is_found_among_missing_samples():
+    z = np.random.default_rng(9).standard_normal((50, 2))
+    z[0] = np.nan
+    z[1:, 1] = 3.0
+    z[10, 1] = np.nan
+    with pytest.raises(
+        DataError, match=r"output 1 of z is constant \(3\) over all its 48 observed"
+    ):
+        check_informative(z, "z")
+    z[:, 1] = np.nan
+    with pytest.raises(DataError, match=r"output 1 of z has no observed sample \(all 50 are"):
+        check_informative(z, "z")
+    z[:, 1] = np.random.default_rng(10).standard_normal(50)
+    z[::3, 1] = np.nan
+    check_informative(z.reshape(2, 25, 2), "z")  # working sensors with gaps pass, also batched

@@ -618,7 +618,7 @@ def tune_from_innovations(
     L = as_float_array(kf.K if filter_gain is None else filter_gain, "filter_gain")
     lags = default_n_lags(model) if n_lags is None else n_lags
     C = sample_autocovariance(e, lags, burn_in=burn_in)  # validates n_lags and burn_in
-    n_used = e.shape[0] - int(burn_in)
+    n_used = int(np.count_nonzero(~np.isnan(e[int(burn_in) :]).all(axis=1)))  # observed ones
     if n_used < 2 * C.shape[0]:
         raise DataError(
             f"{n_used} innovations are too few for n_lags = {C.shape[0]}: at least "
