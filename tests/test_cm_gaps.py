@@ -300,3 +300,30 @@ def test_masked_arrays_and_nan_give_the_same_estimate():
     a = estimate_cm(TWO, with_nan, filter_gain=TWO_GAIN)
     b = estimate_cm(TWO, np.ma.masked_array(z, mask), filter_gain=TWO_GAIN)
     np.testing.assert_array_equal(a.theta, b.theta)
+
+
+def test_tune_from_innovations_of_a_filterpy_filter_that_skipped_updates():
+    """A Saver of a fixed-gain filterpy filter run with update(None) on 10 % of the steps:
+    the skipped steps' y = 0 are no innovations; the tuned Q, R equal CM on the
+    measurements with the same gaps, and are within 4 standard errors of the truth."""
+    from filterpy.common import Saver
+    from filterpy.kalman import KalmanFilter
+
+    from filterpy_noisecov import tune_from_innovations
+
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 20_000, rng=12)
+    skip = np.random.default_rng(13).random(20_000) < 0.1
+    kf = KalmanFilter(dim_x=1, dim_z=1)
+    kf.F, kf.H, kf.K = np.array([[0.9]]), np.array([[1.0]]), np.array([[0.3]])
+    saver = Saver(kf)
+    for k in range(z.shape[0]):
+        kf.update_steadystate(None if skip[k] else z[k])
+        saver.save()
+        kf.predict_steadystate()
+    _, report = tune_from_innovations(kf, saver)
+    gapped = np.where(skip[:, None], np.nan, z)
+    direct = estimate_cm(model, gapped, filter_gain=[[0.3]], burn_in=0, n_lags=2)
+    est = report.estimate
+    np.testing.assert_allclose(est.theta, direct.theta, rtol=1e-9)
+    assert np.all(np.abs(np.asarray(est.theta) - [0.5, 1.0]) < 4 * np.asarray(est.standard_errors))

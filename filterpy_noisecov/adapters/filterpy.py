@@ -23,6 +23,7 @@ from .._tuning import TuningReport, tuning_report
 from .._validation import as_float_array, short_repr
 from ..estimators.cm import (
     cm_design,
+    cm_from_logged_innovations,
     default_n_lags,
     estimate_cm_from_autocovariance,
 )
@@ -355,25 +356,15 @@ def _is_saver(zs: Any) -> bool:
     return hasattr(zs, "z") and not isinstance(zs, np.ndarray)
 
 
-def _refuse_skipped_updates(saver: Any, dim: int) -> None:
-    """A Saver's ``y`` is no innovation where the filter skipped the update: refused.
+def _skipped_updates(saver: Any, dim: int) -> np.ndarray:
+    """Steps where a Saver's filter skipped the update (its ``z`` is missing there).
 
-    filterpy's ``update(None)`` records ``y = 0`` (a missing innovation would silently
-    become zero), and the filter then runs open loop, so the innovations after the gap do
-    not have the fixed-gain autocovariances the correlation method fits.
+    filterpy's ``update(None)`` records ``y = 0`` and the filter runs open loop: those
+    ``y`` are no innovations, so they are marked missing, and the correlation method
+    fits the time-varying autocovariances of a filter that predicts through the gap.
     """
     z = as_measurement_log(saver, dim, "innovations")
-    skipped = np.isnan(z).any(axis=1)
-    if skipped.any():
-        k = int(np.flatnonzero(skipped)[0])
-        raise DataError(
-            f"innovations is a Saver whose filter skipped {int(skipped.sum())} update(s) "
-            f"(first at step {k}: innovations.z[{k}] is missing); filterpy records y = 0 there, "
-            "which is not an innovation, and the fixed-gain filter runs open loop through the "
-            "gap, so its innovations no longer have the autocovariances the correlation "
-            "method fits: tune from the measurements instead, tune(kf, saver, method='mle') "
-            "(which takes missing steps), or pass the innovations of a gap-free stretch."
-        )
+    return np.asarray(np.isnan(z).any(axis=1))
 
 
 def _filter_candidates(
@@ -611,10 +602,13 @@ def tune_from_innovations(
     fm = model_from_filter(kf, q_structure)
     model = fm.model
     source = innovations
+    skipped = None
     if _is_saver(innovations) and hasattr(innovations, "y"):
-        _refuse_skipped_updates(innovations, model.n_outputs)
+        skipped = _skipped_updates(innovations, model.n_outputs)
         source = innovations.y
     e = as_measurement_log(source, model.n_outputs, "innovations")
+    if skipped is not None and skipped.any():
+        e = np.where(skipped[:, None], np.nan, e)  # filterpy's y = 0 there is no innovation
     L = as_float_array(kf.K if filter_gain is None else filter_gain, "filter_gain")
     lags = default_n_lags(model) if n_lags is None else n_lags
     C = sample_autocovariance(e, lags, burn_in=burn_in)  # validates n_lags and burn_in
@@ -626,9 +620,20 @@ def tune_from_innovations(
         )
     structure = NoiseStructure(Q=fm.structure.Q, R=r_structure)
     try:
-        est = estimate_cm_from_autocovariance(
-            model, C, filter_gain=L, structure=structure, n_used=n_used, **options
-        )
+        if np.isnan(e).any():  # the time-varying design of the filter through its gaps
+            est = cm_from_logged_innovations(
+                model,
+                e,
+                filter_gain=L,
+                n_lags=lags,
+                burn_in=burn_in,
+                structure=structure,
+                **options,
+            )
+        else:
+            est = estimate_cm_from_autocovariance(
+                model, C, filter_gain=L, structure=structure, n_used=n_used, **options
+            )
     except IdentifiabilityError as exc:
         raise reworded(exc, FILTER_VOCABULARY) from exc
     report = tuning_report(

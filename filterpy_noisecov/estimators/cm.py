@@ -31,7 +31,7 @@ from .._arguments import as_initial_state, as_inputs, check_filter_gain
 from .._autocovariance import check_lags, streamed_autocovariance
 from .._gain import usable_filter
 from .._linalg import FloatArray
-from .._model import LinearModel, check_model
+from .._model import LinearModel, NoiseStructure, check_model
 from .._result import CMEstimate
 from .._threads import blas_limited
 from .._validation import (
@@ -46,7 +46,7 @@ from .._validation import (
 )
 from .._warnings import warn
 from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
-from ._cm_gaps import GappedPass, time_varying_gains
+from ._cm_gaps import GappedPass, cm_from_gapped_innovations, time_varying_gains
 from ._design import (
     DEFAULT_RANK_RTOL,
     check_rank_rtol,
@@ -56,7 +56,7 @@ from ._design import (
     identifiable_design,
     observability_index,
 )
-from ._memo import GainFacts, cached_design, default_lags, gain_facts
+from ._memo import GainFacts, _resolved, cached_design, default_lags, gain_facts
 from ._refine import (
     DEFAULT_MAX_ITERATIONS,
     DEFAULT_TOLERANCE,
@@ -552,6 +552,49 @@ def estimate_cm_from_autocovariance(
     }
     used = 0 if n_used is None else check_count(n_used, "n_used", minimum=0)
     return solve_cm(design, C, o.constraint, recorded, n_samples=used, burn_in=0)
+
+
+def cm_from_logged_innovations(
+    model: LinearModel,
+    innovations: FloatArray,
+    *,
+    filter_gain: ArrayLike,
+    n_lags: int,
+    burn_in: int,
+    structure: NoiseStructure | None,
+    **options: Any,
+) -> CMEstimate:
+    """CM from logged innovations with missing entries (NaN) of a fixed-gain filter that did
+    not correct with them (a skipped update, or the observed part of a vector).
+
+    Each lag is averaged over the pairs that exist and fitted with the time-varying design
+    of the pattern (see :mod:`filterpy_noisecov.estimators._cm_gaps`); ``options`` as in
+    :func:`estimate_cm_from_autocovariance`.
+    """
+    stray = sorted(set(options) - set(AUTOCOVARIANCE_OPTIONS) - {"structure"})
+    if stray:
+        raise ModelError(
+            f"option(s) {', '.join(stray)} do not apply to logged innovations (only "
+            f"{', '.join(AUTOCOVARIANCE_OPTIONS)} do); remove them."
+        )
+    o = cast(CMOptions, make_options("cm", options | {"structure": structure}))
+    check_model(model)
+    model.require_discrete("the correlation method")
+    L = check_filter_gain(model, filter_gain)
+    lags = check_lags(n_lags)
+    burn = check_count(burn_in, "burn_in", minimum=0)
+    resolved = _resolved(o.structure, model.n_noise, model.n_outputs)
+    resolved.require_free_parameters()
+    recorded = {
+        "gain": "given filter gain",
+        "constraint": check_constraint(o.constraint),
+        "rank_rtol": check_rank_rtol(o.rank_rtol),
+        "structure_Q": resolved.Q.kind,
+        "structure_R": resolved.R.kind,
+    }
+    return cm_from_gapped_innovations(
+        model, innovations, L, lags, burn, resolved, o.constraint, o.rank_rtol, recorded
+    )
 
 
 #: The registry entry of the correlation method.
