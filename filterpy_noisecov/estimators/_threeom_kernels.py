@@ -101,7 +101,13 @@ class Facts(NamedTuple):
     def of(cls, problem: Problem) -> Facts:
         """The facts of one problem."""
         z, model = problem.z, problem.model
-        squares = np.einsum("mnp,mnp->m", z, z) / max(z.shape[1], 1)
+        if problem.observed is None:
+            squares = np.einsum("mnp,mnp->m", z, z) / max(z.shape[1], 1)
+        else:  # the mean square of each output over its observed samples, summed
+            seen = problem.observed
+            filled = np.where(seen, z, 0.0)
+            sums = np.einsum("mnp,mnp->mp", filled, filled)
+            squares = (sums / np.maximum(np.count_nonzero(seen, axis=1), 1)).sum(axis=1)
         band = PLAUSIBILITY_BAND * np.maximum(squares, 1e-300)
         h2 = None if model.H.ndim == 3 else _norm2(model.H)
         evaluators = Evaluator.of(problem.param_Q), Evaluator.of(problem.param_R)
@@ -215,17 +221,26 @@ def measurement_update(
     D: FloatArray,
     kq: int,
     variant: ThirdMoments,
+    observed: BoolArray | None = None,
 ) -> tuple[State, Update]:
-    """Condition the augmented state on one measurement (R, dR at theta[k|k-1])."""
+    """Condition the augmented state on one measurement (R, dR at theta[k|k-1]).
+
+    ``observed`` ``(M, p)`` marks the entries of ``z`` that were measured (None: all of
+    them, the gap-free path); see :func:`_observed_inverse` for the others.
+    """
     p = H.shape[0]
     e = z - s.x @ H.T - u @ D.T
     S = H @ s.Px @ H.T + s.R
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    S_inv, logdet, sign = inverse_and_logdet(S)
+    if observed is None:
+        S_inv, logdet, sign = inverse_and_logdet(S)
+        n_seen: Any = p
+    else:
+        e, S_inv, logdet, sign, n_seen = _observed_inverse(e, S, observed)
     K = s.Px @ H.T @ S_inv
     A = np.eye(s.x.shape[1]) - K @ H
     Sie = np.einsum("mab,mb->ma", S_inv, e)
-    loglik = -0.5 * (logdet + np.einsum("mp,mp->m", e, Sie) + p * np.log(2 * np.pi))
+    loglik = -0.5 * (logdet + np.einsum("mp,mp->m", e, Sie) + n_seen * np.log(2 * np.pi))
     if isinstance(variant, NoMoments) or s.dR.shape[1] == 0:
         N = np.zeros((*s.Pt.shape[:2], p, p))
     else:
@@ -238,6 +253,37 @@ def measurement_update(
     Px = A @ s.Px @ np.swapaxes(A, 1, 2) + K @ s.R @ np.swapaxes(K, 1, 2)
     new = s._replace(x=x, Px=Px, Pxt=Pxt, moments=moments)
     return new, Update(dtheta, fisher, loglik, sign)
+
+
+def _observed_inverse(
+    e: FloatArray, S: FloatArray, observed: BoolArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The measurement update restricted to the observed entries, as a mask.
+
+    With ``E`` the rows of the identity of the observed entries, the update on the
+    observed sub-vector ``E z`` (rows ``E H``, ``E D``, block ``E R E^T``, parameter
+    maps ``E dR_j E^T``) is the full update with ``S^-1`` replaced by
+    ``W = E^T (E S E^T)^-1 E`` and the innovation's missing entries by zero: every
+    term uses ``S^-1`` next to ``H``, ``e``, ``R`` or ``N(i)``, and ``W`` picks their
+    observed block (``K = P H^T W``, ``tr(W G(i))``, ``tr(W G(i) W G(j))``, ...). ``W``
+    is the inverse of ``S`` with its missing rows and columns replaced by those of the
+    identity (a well-conditioned dummy block, decoupled from the observed one, with
+    log-determinant 0), zeroed there afterwards. An entirely missing step gets
+    ``W = 0``: zero gain, ``A = I``, no increment of ``theta``, only the time update.
+
+    Returns the innovation (zero where missing), ``W``, the log-determinant and sign of
+    ``E S E^T`` and the number of observed entries, per run.
+    """
+    p = S.shape[-1]
+    both = observed[:, :, None] & observed[:, None, :]
+    S_inv, logdet, sign = inverse_and_logdet(np.where(both, S, np.eye(p)))
+    return (
+        np.where(observed, e, 0.0),
+        np.where(both, S_inv, 0.0),
+        logdet,
+        sign,
+        np.count_nonzero(observed, axis=1),
+    )
 
 
 def time_update(
@@ -425,13 +471,18 @@ class Problem:
     """Validated inputs of one batched recursion."""
 
     model: LinearModel
-    z: FloatArray  # (M, N, p)
+    z: FloatArray  # (M, N, p), NaN where missing
     u: FloatArray  # (M, N, m)
     param_Q: MatrixParametrisation
     param_R: MatrixParametrisation
     Q_theta: FloatArray
     variant: ThirdMoments
     linear: bool
+    observed: BoolArray | None = None  # (M, N, p) measured entries of z (None: all)
+
+    def seen(self, step: int) -> BoolArray | None:
+        """The observed entries of one step, ``(M, p)`` (None for a gap-free log)."""
+        return None if self.observed is None else self.observed[:, step]
 
 
 def initial_state(
@@ -477,7 +528,8 @@ def advance(problem: Problem, facts: Facts, state: State, step: int, freeze: boo
     u = problem.u[:, step]
     with np.errstate(all="ignore"):  # overflow becomes a divergence flag, not a warning
         kq = facts.Q.n_parameters
-        updated, inc = measurement_update(state, problem.z[:, step], u, H, D, kq, problem.variant)
+        z, seen = problem.z[:, step], problem.seen(step)
+        updated, inc = measurement_update(state, z, u, H, D, kq, problem.variant, seen)
         if not freeze:
             Pt = updated.Pt - inc.fisher
             Pt = 0.5 * (Pt + np.swapaxes(Pt, 1, 2))

@@ -9,7 +9,8 @@ call at all). The results agree with the general path to rounding (about 1e-15).
 Divergence keeps the general path's semantics exactly: a cheap conservative test per
 step; the runs it does not clear are stepped again by the general kernels, which decide
 and say why. A run the kernels flag keeps its numbers from before that step for the rest
-of the log, as there.
+of the log, as there. A missing sample (NaN) is skipped as in the kernels: zero gain, no
+increment, only the time update.
 """
 
 from __future__ import annotations
@@ -51,10 +52,16 @@ class Ops(NamedTuple):
     exp: Callable[[Any], Any]
     log: Callable[[Any], Any]
     isfinite: Callable[[Any], Any]
+    where: Callable[[Any, Any, Any], Any]
 
 
-FLOATS = Ops(math.exp, math.log, math.isfinite)
-ARRAYS = Ops(np.exp, np.log, np.isfinite)
+def _pick(condition: bool, yes: float, no: float) -> float:
+    """``np.where`` of one number."""
+    return yes if condition else no
+
+
+FLOATS = Ops(math.exp, math.log, math.isfinite, _pick)
+ARRAYS = Ops(np.exp, np.log, np.isfinite, np.where)
 
 #: The smallest S whose inverse is finite (the kernels flag smaller ones through their sign).
 TINY = float(np.finfo(np.float64).tiny)
@@ -115,21 +122,29 @@ def _constants(problem: Problem, facts: Facts) -> Constants:
 
 
 def _lean(
-    s: Numbers, z: Any, bu: Any, du: Any, band: Any, c: Constants, ops: Ops
+    s: Numbers, z: Any, bu: Any, du: Any, band: Any, c: Constants, ops: Ops, seen: Any = None
 ) -> tuple[Any, ...]:
     """One step of the kernels' arithmetic on numbers (Python floats or ``(M,)`` arrays),
     equal products formed once: the predicted numbers, ``S``, the log-likelihood term, the
     trajectory entries and a conservative "surely fine" test. On floats, an overflow or a
-    zero raises ArithmeticError or ValueError where the kernels would produce inf or NaN."""
+    zero raises ArithmeticError or ValueError where the kernels would produce inf or NaN.
+
+    ``seen`` (a bool, or ``(M,)`` bools; None for a gap-free log) marks a measured
+    sample; a missing one gets ``S^-1 = 0`` and a zero innovation, as in the kernels:
+    zero gain, no increment, only the time update."""
     x, Px, X0, X1, P00, P01, P11, M0, M1, t0, t1, R, dR = s
     F, h, G, hGG, chol_Q, chol_R, oQ, bQ, oR, bR, Qt, third, quad, inputs = c
-    exp, log, isfinite = ops
+    exp, log, isfinite, where = ops
     e = z - x * h - du if inputs else z - x * h
     S = h * Px * h + R
     Si = 1.0 / S
+    if seen is not None:
+        e, Si = where(seen, e, 0.0), where(seen, Si, 0.0)
     K, Sie = Px * h * Si, Si * e
     A, KS = 1.0 - K * h, K * Sie
     loglik = -0.5 * (log(S) + e * Sie + LOG_2PI)  # S > 0 whenever the step is kept
+    if seen is not None:
+        loglik = where(seen, loglik, 0.0)
     C0, C1 = X0 * h, X1 * h
     d0, d1, C0S = C0 * Sie, C1 * Sie, C0 * Si
     f00, f01, f11 = C0S * C0, C0S * C1, C1 * Si * C1
@@ -213,7 +228,8 @@ class Exact(NamedTuple):
 
 def _exact(problem: Problem, facts: Facts, rows: Any, before: State, step: int) -> Exact:
     """Step ``rows`` (their state ``before``) with the general kernels and test them."""
-    sub = replace(problem, z=problem.z[rows], u=problem.u[rows])
+    observed = None if problem.observed is None else problem.observed[rows]
+    sub = replace(problem, z=problem.z[rows], u=problem.u[rows], observed=observed)
     sub_facts = facts.at(rows)
     done = advance(sub, sub_facts, before, step, False)
     bad = np.asarray(done.bad, dtype=bool)
@@ -232,6 +248,11 @@ class Log(NamedTuple):
 def _log(runs: int, keep_trajectory: bool) -> Log:
     empty: list[Any] | None = [] if keep_trajectory else None
     return Log(np.zeros(runs), np.full(runs, -1, dtype=np.int64), [""] * runs, empty)
+
+
+def _seen(problem: Problem) -> Any:
+    """Which samples were measured, ``(N, M)`` bools (None for gap-free logs)."""
+    return None if problem.observed is None else np.ascontiguousarray(problem.observed[:, :, 0].T)
 
 
 def _inputs(problem: Problem) -> tuple[Any, Any]:
@@ -265,6 +286,7 @@ def _run_arrays(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
     c = _constants(problem, facts)
     s = tuple(np.array(a) for a in _numbers(state))
     zt = np.ascontiguousarray(problem.z[:, :, 0].T)
+    seen = _seen(problem)
     bu, du = _inputs(problem)
     n_samples = zt.shape[0]
     alive = np.ones(zt.shape[1], dtype=bool)
@@ -272,7 +294,8 @@ def _run_arrays(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
     for step in range(n_samples):
         with np.errstate(all="ignore"):
             data = (zt[step], bu[step], du[step], facts.band)
-            new, _, loglik, upd, ok = _lean(s, *data, c, ARRAYS)
+            measured = None if seen is None else seen[step]
+            new, _, loglik, upd, ok = _lean(s, *data, c, ARRAYS, measured)
         verdict = None
         if not (ok | ~alive if some_dead else ok).all():  # one reduction on the usual step
             rows = np.nonzero(~ok & alive)[0]
@@ -296,14 +319,15 @@ def _run_arrays(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
 
 
 def _float_step(
-    problem: Problem, facts: Facts, c: Constants, s: Numbers, data: tuple[float, ...], at: Any
+    problem: Problem, facts: Facts, c: Constants, s: Numbers, data: tuple[Any, ...], at: Any
 ) -> tuple[Numbers, float, tuple[float, ...], str | None]:
     """One step of one live run (``at`` = run, step) on floats: the predicted numbers, the
-    log-likelihood term, the trajectory entries and, if it just diverged, why."""
+    log-likelihood term, the trajectory entries and, if it just diverged, why (``data``:
+    the sample, ``B u``, ``D u``, the band and whether it was measured, None: gap-free)."""
     r, step = at
     try:
-        z, bu, du, band = data
-        new, _, loglik, upd, ok = _lean(s, z, bu, du, band, c, FLOATS)
+        z, bu, du, band, seen = data
+        new, _, loglik, upd, ok = _lean(s, z, bu, du, band, c, FLOATS, seen)
     except (ArithmeticError, ValueError):  # overflow or a zero: the kernels give inf/NaN
         new, ok = None, False
     if new is not None and ok:
@@ -322,12 +346,15 @@ def _stretch(
 ) -> tuple[Numbers, int, float]:
     """One live run's steps from ``start`` while each is surely fine: the numbers, the step
     that was not (or the number of steps) and the innovation covariance of the last done."""
-    z, bu, du, band = data
+    z, bu, du, band, seen = data
     total, trajectory, S_end = 0.0, log.trajectory, math.nan
     step = start
     try:
         for step in range(start, len(z)):
-            new, S, loglik, upd, ok = _lean(s, z[step], bu[step], du[step], band, c, FLOATS)
+            measured = None if seen is None else seen[step]
+            new, S, loglik, upd, ok = _lean(
+                s, z[step], bu[step], du[step], band, c, FLOATS, measured
+            )
             if not ok:
                 break
             total += loglik
@@ -349,14 +376,16 @@ def _run_one(problem: Problem, state: State, facts: Facts, log: Log) -> tuple[Nu
     s = tuple(float(a[0]) for a in _numbers(state))
     bu, du = (a[:, 0].tolist() for a in _inputs(problem))
     z = problem.z[0, :, 0].tolist()
-    data, n_samples, step = (z, bu, du, float(facts.band[0])), len(z), 0
+    seen = _seen(problem)
+    seen = None if seen is None else seen[:, 0].tolist()
+    data, n_samples, step = (z, bu, du, float(facts.band[0]), seen), len(z), 0
     alive, S_end = True, math.nan
     while step < n_samples:
         s, step, S_end = _stretch(s, data, c, step, log)
         if step == n_samples:
             break
         before, S_end = s, c.H * s[1] * c.H + s[11]
-        one = (z[step], bu[step], du[step], data[3])
+        one = (z[step], bu[step], du[step], data[3], None if seen is None else seen[step])
         s, loglik, upd, why = _float_step(problem, facts, c, s, one, (0, step))
         if log.trajectory is not None:
             log.trajectory.append((upd, None))
@@ -376,14 +405,20 @@ def _lockstep(
     """Step every live run once (``at`` = step, alive flags, log): each run's numbers and
     trajectory entries, and the runs that just diverged with why."""
     step, alive, log = at
-    z, bu, du, band = data
+    z, bu, du, band, seen = data
     fresh: list[tuple[int, str]] = []
     steps: list[tuple[Numbers, tuple[float, ...]]] = []
     for r, s in enumerate(states):
         if not alive[r]:  # a diverged run stays at its last good numbers
             steps.append((s, (math.nan,) * 5))
             continue
-        one = (z[r][step], bu[r][step], du[r][step], band[r])
+        one = (
+            z[r][step],
+            bu[r][step],
+            du[r][step],
+            band[r],
+            None if seen is None else seen[r][step],
+        )
         new, loglik, upd, why = _float_step(problem, facts, c, s, one, (r, step))
         log.loglik[r] += loglik
         if why is not None:
@@ -402,7 +437,8 @@ def _run_floats(problem: Problem, state: State, facts: Facts, log: Log) -> tuple
     runs, n_samples, _ = problem.z.shape
     states = [tuple(float(a[r]) for a in _numbers(state)) for r in range(runs)]
     bu, du = (a.T.tolist() for a in _inputs(problem))
-    data = (problem.z[:, :, 0].tolist(), bu, du, facts.band.tolist())
+    seen = None if problem.observed is None else problem.observed[:, :, 0].tolist()
+    data = (problem.z[:, :, 0].tolist(), bu, du, facts.band.tolist(), seen)
     alive, last = [True] * runs, states
     for step in range(n_samples):
         steps, fresh = _lockstep(problem, facts, c, states, data, (step, alive, log))

@@ -34,6 +34,13 @@ third moments (``M = 0``, ``N = 0``) and the quadratic term the recursion is
 the plain augmented EKF, whose ``P_xtheta`` stays zero from a zero start:
 ``theta`` never moves.
 
+Missing measurements (NaN) skip the measurement update of their sample; a partly
+measured vector is updated with its measured entries only, i.e. on ``E z``, ``E H``,
+``E D``, ``E R E^T`` and ``E dR_j E^T`` with ``E`` the rows of the identity that pick
+them, which is the update above with ``S^-1`` replaced by ``W = E^T (E S E^T)^-1 E`` and
+the missing innovations by zero (how the batched kernels mask it, see
+:func:`._threeom_kernels._observed_inverse`). A gap-free log takes the unmasked update.
+
 Divergence is checked after every step: NaN/inf, an indefinite ``P_theta``,
 ``Q(theta)`` or ``R(theta)``, a non-positive innovation covariance, or a
 finite runaway: ``tr R`` or ``||H||^2 tr(G Q G^T)`` above
@@ -71,6 +78,7 @@ from .._validation import (
     as_time_series,
     check_informative,
     data_scale,
+    root_mean_square,
 )
 from .._warnings import warn
 from ..exceptions import (
@@ -150,7 +158,8 @@ def frozen_score(
 
     The 3-OM recursion with ``theta`` and ``P_theta = I`` frozen sums the score
     of the Kalman filter's prediction-error log-likelihood from ``(x0, P0)``;
-    the tests compare it with finite differences.
+    the tests compare it with finite differences. NaN entries of
+    ``measurements`` are missing (the likelihood of the observed entries).
 
     Returns
     -------
@@ -169,7 +178,10 @@ def frozen_score(
     >>> grad.shape
     (2,)
     """
-    z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
+    z = as_time_series(
+        measurements, "measurements", model.n_outputs, channel_name="n_outputs", allow_missing=True
+    )
+    missing = np.isnan(z)
     param_Q, param_R = _parametrisations(model, structure, parametrisation)
     Q_arr = as_covariance(Q, "Q", model.n_noise)
     R_arr = as_covariance(R, "R", model.n_outputs, positive_definite=True)
@@ -184,6 +196,7 @@ def frozen_score(
         np.zeros((k, k)),
         VARIANTS["3-om"],
         parametrisation == "linear",
+        ~missing[None] if missing.any() else None,
     )
     start = as_initial_state(model, x0, ())
     P0_arr = as_covariance(P0, "P0", n)
@@ -291,23 +304,69 @@ def run_threeom(model: LinearModel, data: Data, options: RecursiveOptions) -> Th
 
 
 def _measurement_batch(model: LinearModel, measurements: ArrayLike) -> Batch:
-    """The checked measurements as a batch (a single log becomes a batch of one)."""
-    z = as_time_series(measurements, "measurements", model.n_outputs, channel_name="n_outputs")
-    check_informative(z, "measurements")
-    data_scale(z)  # refuses data whose covariances leave float64
+    """The checked measurements as a batch (a single log becomes a batch of one).
+
+    NaN, None and masked entries are missing (NaN in the batch); infinities are refused.
+    """
+    z = as_time_series(
+        measurements, "measurements", model.n_outputs, channel_name="n_outputs", allow_missing=True
+    )
+    batch = Batch.of(z)
+    observed = _observed(batch.runs)
+    if observed is not None:
+        _check_observed(batch.runs, observed)
+        data_scale(z, root_mean_square(batch.runs[observed]))  # refuses data beyond float64
+    else:
+        check_informative(z, "measurements")
+        data_scale(z)  # refuses data whose covariances leave float64
     if model.n_steps is not None and z.shape[-2] > model.n_steps:
         raise ModelError(
             f"measurements have {z.shape[-2]} samples but the time-varying model only "
             f"{model.n_steps} steps."
         )
-    return Batch.of(z)
+    return batch
+
+
+def _observed(z: FloatArray) -> BoolArray | None:
+    """Which entries of ``z`` were measured (None when all were: the gap-free path)."""
+    missing = np.isnan(z)
+    return ~missing if missing.any() else None
+
+
+def _check_observed(z: FloatArray, observed: BoolArray) -> None:
+    """A log with gaps (``(M, N, p)``): refuse a run with nothing measured, and an output
+    whose measured values never change (a dead sensor, as :func:`check_informative` says
+    for gap-free logs)."""
+    runs, n_samples = z.shape[:2]
+    samples = np.count_nonzero(observed.any(axis=2), axis=1)  # samples with a measured entry
+    if np.any(samples == 0):
+        run = int(np.argmin(samples))
+        where, drop = (f" in run {run}", " or drop that run") if runs > 1 else ("", "")
+        raise DataError(
+            f"measurements are all missing (NaN, None or masked){where}: 0 of {n_samples} "
+            f"samples observed, nothing to estimate from; pass a log with measured samples{drop}."
+        )
+    counts = np.count_nonzero(observed, axis=1)  # (runs, channels)
+    lowest, highest = np.fmin.reduce(z, axis=1), np.fmax.reduce(z, axis=1)  # NaN-blind
+    constant = (counts >= 2) & (lowest == highest)
+    if np.any(constant):
+        run, channel = (int(i) for i in np.argwhere(constant)[0])
+        where = f" in run {run}" if runs > 1 else ""
+        raise DataError(
+            f"output {channel} of measurements is constant ({lowest[run, channel]:g}) over all "
+            f"its {int(counts[run, channel])} observed samples{where}: a dead or saturated "
+            "sensor carries no noise to estimate; drop that output (its row of H) or use a log "
+            "where it works."
+        )
 
 
 def _set_up(
     model: LinearModel, data: Data, o: RecursiveOptions, batch: Batch, variant: str
 ) -> tuple[Problem, State, dict[str, FloatArray]]:
-    """The validated recursion problem, its initial state and the priors it started from."""
+    """The validated recursion problem (NaN measurements missing), its initial state and
+    the priors it started from."""
     zb = batch.runs
+    observed = _observed(zb)
     raw_u = data.inputs
     u = as_inputs(model, raw_u, zb if raw_u is None or np.ndim(raw_u) == 3 else batch.original)
     ub = np.broadcast_to(u if u.ndim == 3 else u[None], (*zb.shape[:-1], model.n_inputs))
@@ -324,6 +383,8 @@ def _set_up(
             f"sample(s) of {model.n_outputs} output(s) for {k} parameters; use a log of at least "
             f"{-(-k // max(model.n_outputs, 1))} samples."
         )
+    if observed is not None:
+        _require_observed(observed, k, batch.single)
     n = model.n_states
     P0 = np.eye(n) if o.P0 is None else as_covariance(o.P0, "P0", n)
     Pt0 = np.eye(k) if o.P_theta0 is None else as_covariance(o.P_theta0, "P_theta0", k)
@@ -340,10 +401,29 @@ def _set_up(
         )
     Qt = np.zeros((k, k)) if o.Q_theta is None else as_covariance(o.Q_theta, "Q_theta", k)
     linear = o.parametrisation == "linear"
-    problem = Problem(model, zb, np.asarray(ub), param_Q, param_R, Qt, VARIANTS[variant], linear)
+    problem = Problem(
+        model, zb, np.asarray(ub), param_Q, param_R, Qt, VARIANTS[variant], linear, observed
+    )
     start = as_initial_state(model, data.x0, zb.shape[:1])
     state = initial_state(problem, theta0, Pt0, start, P0, Pxt0)
     return problem, state, {"Q0": Q0, "R0": R0, "P0": P0, "P_theta0": Pt0}
+
+
+def _require_observed(observed: BoolArray, k: int, single: bool) -> None:
+    """At least as many measured scalars as parameters in every run of a log with gaps."""
+    values = np.count_nonzero(observed, axis=(1, 2))
+    if np.all(values >= k):
+        return
+    run = int(np.argmin(values))
+    n_samples, p = observed.shape[1:]
+    samples = int(np.count_nonzero(observed[run].any(axis=1)))
+    where = "" if single else f" in run {run}"
+    raise DataError(
+        f"3-OM needs at least as many observed scalar measurements as parameters: measurements"
+        f"{where} have {int(values[run])} observed value(s) in {samples} of {n_samples} "
+        f"sample(s) ({p} output(s)) for {k} parameters; use a longer log, one with fewer "
+        "missing samples, or estimate fewer parameters (a NoiseStructure)."
+    )
 
 
 @documented(ThreeOMOptions)
@@ -367,7 +447,10 @@ def estimate_threeom(
     ----------
     model : LinearModel
     measurements : (N, p) or (n_runs, N, p) array_like
-        A leading batch axis runs many logs at once, vectorised.
+        A leading batch axis runs many logs at once, vectorised. NaN, None
+        or masked entries are missing: a missing sample gets no measurement
+        update (only the prediction), a partly measured one an update with
+        its measured entries only; each run may have its own gaps.
     inputs : (N, m) or (n_runs, N, m) array_like, optional
         Known inputs (required when the model has ``B``/``D``).
     x0 : (n,) or (n_runs, n) array_like, optional
@@ -390,7 +473,8 @@ def estimate_threeom(
     IdentifiabilityError
         A time-invariant model whose structure the data cannot determine.
     DataError
-        Fewer scalar measurements than parameters.
+        Fewer (observed) scalar measurements than parameters, a log (or run)
+        with nothing measured, or an infinite measurement.
 
     Warns
     -----
@@ -407,6 +491,13 @@ def estimate_threeom(
     >>> est = estimate_threeom(model, z, Q0=1.0, R0=0.5, x0=[20.0], P0=[[1.0]])
     >>> est.Q.shape, bool(abs(est.Q.mean() - 0.57) < 0.05), bool(abs(est.R.mean() - 1.0) < 0.05)
     ((500, 1, 1), True, True)
+
+    Missing samples are NaN (or None, or masked):
+
+    >>> z[:, 1::10] = np.nan  # one sample in ten lost
+    >>> gaps = estimate_threeom(model, z, Q0=1.0, R0=0.5, x0=[20.0], P0=[[1.0]])
+    >>> gaps.notes[-1].split(";")[0]
+    'missing measurements: 361 of 401 samples observed per run'
     """
     opts = cast(ThreeOMOptions, make_options("threeom", options))
     return run_threeom(model, Data(measurements, inputs, x0), opts)
@@ -439,10 +530,16 @@ def require_identifiable(
 
 
 def _prior_advice(problem: Problem, x0: FloatArray, P0: FloatArray, R0: FloatArray) -> str:
-    """A hint when the first measurement is far outside the prior (a common cause)."""
+    """A hint when the first measurement is far outside the prior (a common cause); only its
+    measured entries count."""
     _, H, _, _, D = problem.model.at(0)
     e = problem.z[0, 0] - np.atleast_2d(x0)[0] @ H.T - problem.u[0, 0] @ D.T
     S = H @ P0 @ H.T + R0
+    seen = problem.seen(0)
+    if seen is not None:
+        if not seen[0].any():
+            return ""
+        e, S = e[seen[0]], S[np.ix_(seen[0], seen[0])]
     nis = float(e @ np.linalg.solve(S, e))
     if nis <= 1e4:
         return ""
@@ -489,10 +586,11 @@ def _result(
     entries = np.concatenate(
         [param_Q.structure.parameters(Q), param_R.structure.parameters(R)], axis=1
     )
-    Q, R, entries, notes = _onto_cone(structure, Q, R, entries, diverged)
+    Q, R, entries, cone_notes = _onto_cone(structure, Q, R, entries, diverged)
+    notes = cone_notes + _gap_notes(problem.observed, batch.single)
     covariance = np.where(diverged[:, None, None], np.nan, covariance)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=1, axis2=2), 0.0))
-    on_boundary = (_on_boundary(structure, Q, R, se) | bool(notes)) & ~diverged
+    on_boundary = (_on_boundary(structure, Q, R, se) | bool(cone_notes)) & ~diverged
     ok = ~diverged
     if np.any(ok):
         stuck = _warn_nothing_learnt(
@@ -528,6 +626,29 @@ def _result(
         trajectory=trajectory,
         innovation_covariance=pick(out.innovation_covariance),
         structure=structure,
+    )
+
+
+def _gap_notes(observed: BoolArray | None, single: bool) -> tuple[str, ...]:
+    """How much of a log with gaps was measured (nothing for a gap-free log)."""
+    if observed is None:
+        return ()
+    n_samples, p = observed.shape[1:]
+    samples = np.count_nonzero(observed.any(axis=2), axis=1)
+    values = np.count_nonzero(observed, axis=(1, 2))
+    partial = np.count_nonzero(observed.any(axis=2) & ~observed.all(axis=2), axis=1)
+
+    def span(counts: Any) -> str:
+        low, high = int(counts.min()), int(counts.max())
+        return f"{low}" if low == high else f"{low} to {high}"
+
+    per = "" if single else " per run"
+    text = f"missing measurements: {span(samples)} of {n_samples} samples observed{per}"
+    if p > 1:
+        text += f" ({span(values)} of {n_samples * p} values; {span(partial)} partly observed)"
+    return (
+        text + "; a missing sample gets no measurement update (the prediction carries the state "
+        "and the covariances on), a partly observed one an update with its observed entries.",
     )
 
 
