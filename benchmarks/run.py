@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_accuracy
 import bench_cm
 import bench_floor
+import bench_gaps
 import bench_mle
 import bench_peers
 import bench_scale
@@ -40,6 +41,7 @@ BENCHMARKS = {
     "floor_threeom": floor_threeom,
     "floor_design": floor_design,
     "floor_psd": floor_psd,
+    "gaps": bench_gaps,
 }
 
 
