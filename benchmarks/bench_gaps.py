@@ -15,7 +15,7 @@ One model (n = 4, p = 2, diagonal Q, full R, the truth's steady-state gain held 
 Every row times the gap-free estimate, the gapped estimate and the gapped path's two
 large parts (best of ``repeats`` rounds that run each call once, so a change in the
 machine's load affects them alike): (a) the fixed-gain filter through the gaps
-(``_gapped_filter.gapped_innovations``), (b) the time-varying design
+(``_innovations.gapped_innovations``), (b) the time-varying design
 (``estimators._design_tv.expected_lag_sums``), both called directly with the arguments
 ``estimate_cm`` passes them (see ``estimators/_cm_gaps.py``) and with one BLAS thread as
 inside ``estimate_cm``; (c) the rest is the estimate's time minus (a) and (b) (the lag
@@ -62,8 +62,9 @@ from filterpy_noisecov import (
     simulate,
     steady_state_gain,
 )
+from filterpy_noisecov._autocovariance import masked_lag_sums
 from filterpy_noisecov._gain import burn_in_for
-from filterpy_noisecov._gapped_filter import ObservedPattern, gapped_innovations, masked_lag_sums
+from filterpy_noisecov._innovations import ObservedPattern, gapped_innovations
 from filterpy_noisecov._threads import one_blas_thread
 from filterpy_noisecov._validation import data_scale
 from filterpy_noisecov.estimators._cm_gaps import (

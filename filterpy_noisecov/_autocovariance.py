@@ -6,12 +6,14 @@ Convention: ``C[j] = E[e[k+j] e[k]^T]`` (the later sample on the left), so
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ._arguments import check_filter_gain, closed_loop_matrix
 from ._filters import InnovationFilter, innovation_filter
-from ._innovations import chunk_length
+from ._innovations import BoolArray, ObservedPattern, chunk_length
 from ._linalg import FloatArray, SchurForm, power_stack, spectral_norms
 from ._model import LinearModel
 from ._stein import rhs_block_size
@@ -21,9 +23,11 @@ from .exceptions import DataError, DimensionError
 
 __all__ = [
     "AutocovarianceMap",
+    "MaskedLagSums",
     "check_lags",
     "lagged_products",
     "lagged_sums",
+    "masked_lag_sums",
     "sample_autocovariance",
     "streamed_autocovariance",
     "theoretical_autocovariance",
@@ -92,8 +96,6 @@ def sample_autocovariance(
         )
     missing = np.isnan(kept)
     if missing.any():  # the average over the pairs that exist
-        from ._gapped_filter import ObservedPattern, masked_lag_sums  # it builds on this module
-
         pattern = ObservedPattern.of(kept)
         scale = data_scale(pattern.filled, float(np.sqrt(np.mean(kept[~missing] ** 2))))
         sums = masked_lag_sums(pattern.filled / scale, pattern.observed, lags, 0, 1)
@@ -357,3 +359,61 @@ def theoretical_autocovariance(
     mapping = AutocovarianceMap(model, L, check_lags(n_lags))
     C_Q, C_R = mapping(Q_arr[None], R_arr[None])
     return np.asarray(C_Q[0] + C_R[0])
+
+
+@dataclass(frozen=True, eq=False)
+class MaskedLagSums:
+    """``sum_k e[k+j] e[k]^T`` over the observed pairs with ``k >= burn_in``, and their counts,
+    for the whole log and for contiguous batches of it (for batch-means standard errors).
+
+    ``sums`` and ``counts`` are ``(..., n_lags, p, p)``; ``batch_sums`` and
+    ``batch_counts`` ``(..., n_batches, n_lags, p, p)``, the batches split by the
+    earlier sample of each pair.
+    """
+
+    sums: FloatArray
+    counts: FloatArray
+    batch_sums: FloatArray
+    batch_counts: FloatArray
+
+    @property
+    def autocovariance(self) -> FloatArray:
+        """The sample autocovariances over the observed pairs (NaN where no pair exists)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.asarray(np.where(self.counts > 0, self.sums / self.counts, np.nan))
+
+
+def masked_lag_sums(
+    e: FloatArray, observed: BoolArray, n_lags: int, burn_in: int, n_batches: int
+) -> MaskedLagSums:
+    """Lag sums of innovations ``e`` (zero at missing entries) over the observed pairs.
+
+    The pairs of each lag are cut into ``n_batches`` equal runs of consecutive earlier
+    samples (the last one shorter), each summed by one small matrix product.
+    """
+    n_samples = e.shape[-2]
+    weights = observed.astype(np.float64)
+    lead, p = e.shape[:-2], e.shape[-1]
+    batch_sums = np.zeros((*lead, n_batches, n_lags, p, p))
+    batch_counts = np.zeros_like(batch_sums)
+    n_pairs0 = max(n_samples - burn_in, 0)
+    length = max(-(-n_pairs0 // n_batches), 1)  # pairs per batch (lag 0; fewer at lag j)
+    for j in range(n_lags):
+        pairs = n_samples - burn_in - j
+        if pairs <= 0:
+            continue
+        for values, out in ((e, batch_sums), (weights, batch_counts)):
+            later = _batched(values[..., burn_in + j :, :], n_batches, length)
+            earlier = _batched(values[..., burn_in : n_samples - j, :], n_batches, length)
+            out[..., j, :, :] = np.swapaxes(later, -1, -2) @ earlier
+    return MaskedLagSums(
+        batch_sums.sum(axis=-4), batch_counts.sum(axis=-4), batch_sums, batch_counts
+    )
+
+
+def _batched(values: FloatArray, n_batches: int, length: int) -> FloatArray:
+    """``(..., P, p)`` rows as ``(..., n_batches, length, p)``, padded with zero rows."""
+    rows = values.shape[-2]
+    padded = np.zeros((*values.shape[:-2], n_batches * length, values.shape[-1]))
+    padded[..., :rows, :] = values
+    return padded.reshape(*values.shape[:-2], n_batches, length, values.shape[-1])

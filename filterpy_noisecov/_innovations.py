@@ -1,18 +1,37 @@
-"""Fixed-gain innovation sequences (the filter kernels CM and the diagnostics run on)."""
+"""Fixed-gain innovation sequences (the filter kernels CM and the diagnostics run on).
+
+A missing entry of ``z[k]`` (NaN) does not correct the state: the filter updates with the
+observed part of the vector (``x[k|k] = x[k|k-1] + L M_k e[k]``, ``M_k`` the diagonal mask
+of observed entries) and predicts open-loop through a fully missing step
+(:func:`gapped_innovations`). The same recursion runs time-varying models (``F_k``,
+``H_k``, ... with a leading time axis) and time-varying gains ``L_k``. Gap-free,
+time-invariant logs keep the vectorised kernels of :mod:`filterpy_noisecov._filters`.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+import scipy.linalg.lapack
 from numpy.typing import ArrayLike
 
-from ._arguments import as_initial_state, as_inputs, check_filter_gain
+from ._arguments import as_initial_state, as_inputs, check_filter_gain, closed_loop_matrix
 from ._filters import InnovationFilter, innovation_filter
-from ._linalg import FloatArray
+from ._linalg import FloatArray, power_stack
 from ._model import LinearModel
 from ._threads import blas_limited
 from ._validation import as_time_series
 
-__all__ = ["CHUNK_ELEMENTS", "chunk_length", "filtered_innovations", "innovations"]
+__all__ = [
+    "CHUNK_ELEMENTS",
+    "ObservedPattern",
+    "chunk_length",
+    "filtered_innovations",
+    "gapped_innovations",
+    "innovations",
+    "step_matrix",
+]
 
 
 def innovations(
@@ -72,8 +91,6 @@ def innovations(
     start = as_initial_state(model, x0, z.shape[:-2])
     missing = np.isnan(z)
     if missing.any():
-        from ._gapped_filter import ObservedPattern, gapped_innovations  # it builds on this one
-
         e = gapped_innovations(model, ObservedPattern.of(z), L, u, start)
         e[missing] = np.nan  # no innovation where nothing was measured
         return e
@@ -105,4 +122,228 @@ def filtered_innovations(
         e[..., begin:stop, :], state = kernel.run(
             z[..., begin:stop, :], u[..., begin:stop, :], state
         )
+    return e
+
+
+BoolArray = np.ndarray[tuple[int, ...], np.dtype[np.bool_]]
+
+
+@dataclass(frozen=True, eq=False)
+class ObservedPattern:
+    """Which entries of a ``(..., N, p)`` log were observed.
+
+    ``observed`` is True where a value was measured; ``filled`` is the log with
+    its missing entries set to zero (never used as data: every sum that reads it
+    is weighted by ``observed``).
+    """
+
+    observed: BoolArray
+    filled: FloatArray
+
+    @classmethod
+    def of(cls, z: FloatArray) -> ObservedPattern:
+        observed = ~np.isnan(z)
+        return cls(observed, np.where(observed, z, 0.0))
+
+    @property
+    def any_missing(self) -> bool:
+        return not bool(self.observed.all())
+
+    @property
+    def n_observed(self) -> int:
+        """Observed scalar entries (all runs)."""
+        return int(np.count_nonzero(self.observed))
+
+    def same_for_all_runs(self) -> bool:
+        """True for one log, or a batch whose runs all miss the same entries."""
+        obs = self.observed
+        return obs.ndim == 2 or bool(np.all(obs == obs[:1]))
+
+
+def step_matrix(matrix: FloatArray, k: int) -> FloatArray:
+    """Step ``k`` of a model matrix that may carry a leading time axis."""
+    return matrix[k] if matrix.ndim == 3 else matrix
+
+
+def gapped_innovations(
+    model: LinearModel,
+    pattern: ObservedPattern,
+    gains: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+) -> FloatArray:
+    """Innovations of the fixed-gain filter through the gaps (zero at missing entries).
+
+    ``gains`` is the filter-form gain ``L`` ``(n, p)`` or one per step ``(N, n, p)``;
+    the filter starts from the prior ``x0`` (``(n,)`` or ``(n_runs, n)``).
+
+    A time-invariant model with a fixed gain runs the gap-free kernels twice
+    (:func:`_superposed`); otherwise the recursion takes one step per sample,
+    vectorised over runs.
+    """
+    if not model.is_time_varying and gains.ndim == 2:
+        superposed = _superposed(model, pattern, gains, u, x0)
+        if superposed is not None:
+            return superposed
+    return _stepped(model, pattern, gains, u, x0)
+
+
+#: The impulse response of the gap-free filter is cut where ``||Fbar^t||`` is below this.
+RESPONSE_CUT = 1e-17
+#: Longest impulse response (steps) and widest band (missing entries) of the superposition.
+MAX_RESPONSE = 4096
+MAX_BAND = 2048
+
+
+def _superposed(
+    model: LinearModel, pattern: ObservedPattern, L: FloatArray, u: FloatArray, x0: FloatArray
+) -> FloatArray | None:
+    """The gapped filter as a gap-free one on a completed log (None if too costly).
+
+    A *base* filter corrects with the entries observed most of the time (all of them,
+    unless a sensor reports less than half the time, like a slow one) and is run by the
+    gap-free kernels. Where the log departs from the base, the gapped filter is matched
+    exactly: a missing base entry is replaced by the filter's own prediction of it (its
+    innovation is then zero, so it corrects nothing), and an observed entry outside the
+    base adds its correction ``F L_a e_a`` as a known input. The base innovations are
+    affine in those unknowns, through the base filter's impulse response
+    ``H Fbar_b^(t-1) F L``, so matching them is a unit lower-triangular system, banded
+    because the response decays: solved once per run (LAPACK ``tbtrs``), then the
+    completed log is filtered. Exact up to the cut of the response (``||Fbar^t|| < 1e-17``).
+    """
+    observed = pattern.observed
+    runs_obs = observed.reshape(-1, *observed.shape[-2:])
+    majority = runs_obs.mean(axis=(0, 1)) >= 0.5
+    for base in (majority, np.ones_like(majority)) if not majority.all() else (majority,):
+        if not base.any():
+            continue
+        out = _superposed_on(model, pattern, L, u, x0, base)
+        if out is not None:
+            return out
+    return None
+
+
+def _superposed_on(
+    model: LinearModel,
+    pattern: ObservedPattern,
+    L: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    base: np.ndarray,
+) -> FloatArray | None:
+    """:func:`_superposed` with the base filter of the entries ``base``."""
+    z, observed = pattern.filled, pattern.observed
+    L_base = L * base
+    horizon = _response_horizon(closed_loop_matrix(model, L_base))
+    if horizon is None:
+        return None
+    powers = power_stack(np.eye(model.n_states), closed_loop_matrix(model, L_base), horizon)
+    # response[t - 1] = H Fbar_b^(t-1) F L: how a correction along F L_a at step k moves
+    # the base innovations at step k + t.
+    response = model.H @ powers[:horizon] @ (model.F @ L)
+    outside = np.flatnonzero(~base)  # their corrections enter as extra known inputs
+    if outside.size:
+        aug = LinearModel(
+            model.F,
+            model.H,
+            G=model.G,
+            B=np.hstack([model.B, model.F @ L[:, outside]]),
+            D=np.hstack([model.D, np.zeros((model.n_outputs, outside.size))]),
+        )
+        u = np.concatenate([u, np.zeros((*u.shape[:-1], outside.size))], axis=-1)
+    else:
+        aug = model
+    slot = np.full(model.n_outputs, -1)
+    slot[outside] = model.n_inputs + np.arange(outside.size)
+    lead = z.shape[:-2]
+    completed = z.copy()
+    flat_z = completed.reshape(-1, *z.shape[-2:])
+    flat_u = u.reshape(flat_z.shape[0], *u.shape[-2:])
+    e0 = filtered_innovations(aug, z, L_base, u, x0).reshape(flat_z.shape)
+    for r in range(flat_z.shape[0]):
+        departs = observed[r] != base[None, :] if observed.ndim == 3 else observed != base
+        steps, entries = np.nonzero(departs)
+        if steps.size == 0:
+            continue
+        # +1: a missing base entry (its value unknown); -1: an observed outside entry
+        # (its correction unknown).
+        sign = np.where(base[entries], 1.0, -1.0)
+        s = _departures(response, steps, entries, sign, -sign * e0[r, steps, entries])
+        if s is None:
+            return None
+        inside = base[entries]
+        flat_z[r, steps[inside], entries[inside]] = s[inside]
+        flat_u[r, steps[~inside], slot[entries[~inside]]] = s[~inside]
+    e = filtered_innovations(aug, completed, L_base, u, x0)
+    e[~observed] = 0.0
+    return e.reshape(*lead, *z.shape[-2:]) if lead else e
+
+
+def _response_horizon(Fbar: FloatArray) -> int | None:
+    """The first ``t`` with ``||Fbar^t||_F <= RESPONSE_CUT`` (None beyond MAX_RESPONSE)."""
+    count = 64
+    while True:
+        powers = power_stack(np.eye(Fbar.shape[0]), Fbar, count + 1)
+        with np.errstate(invalid="ignore"):
+            small = np.sqrt(np.einsum("kab,kab->k", powers, powers)) <= RESPONSE_CUT
+        if small.any():
+            return int(np.argmax(small))
+        if count >= MAX_RESPONSE:
+            return None
+        count = min(4 * count, MAX_RESPONSE)
+
+
+def _departures(
+    response: FloatArray, steps: np.ndarray, entries: np.ndarray, sign: FloatArray, rhs: FloatArray
+) -> FloatArray | None:
+    """Solve ``s_i - sign_i sum_j R(i, j) s_j = rhs_i`` over the earlier departures ``j``
+    within the response's reach (``R(i, j) = response[t_i - t_j - 1][a_i, a_j]``):
+    unit lower triangular and banded."""
+    horizon = response.shape[0]
+    # Band width: the most departures within `horizon` steps before any departure.
+    first_in_reach = np.searchsorted(steps, steps - horizon, side="left")
+    band = int(np.max(np.arange(steps.size) - first_in_reach, initial=0))
+    if band > MAX_BAND:
+        return None
+    m = steps.size
+    # LAPACK's lower band layout ab[o, j] = A[j + o, j], built as its Fortran-ordered
+    # transpose (tbtrs would copy a C-ordered one).
+    band_t = np.zeros((m, band + 1))
+    for o in range(1, band + 1):
+        lag = steps[o:] - steps[: m - o]
+        ok = lag <= horizon  # lag >= 1 too: entries of one step do not interact
+        ok &= lag >= 1
+        earlier = np.flatnonzero(ok)
+        later = earlier + o
+        band_t[earlier, o] = (
+            -sign[later] * response[lag[earlier] - 1, entries[later], entries[earlier]]
+        )
+    y, info = scipy.linalg.lapack.dtbtrs(band_t.T, rhs[:, None], uplo="L", diag="U")
+    return np.asarray(y[:, 0]) if info == 0 else None
+
+
+def _stepped(
+    model: LinearModel,
+    pattern: ObservedPattern,
+    gains: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+) -> FloatArray:
+    """The gapped recursion one step per sample (time-varying models and gains)."""
+    z, observed = pattern.filled, pattern.observed
+    lead, (n_samples, _) = z.shape[:-2], z.shape[-2:]
+    x = np.broadcast_to(x0, (*lead, model.n_states)).astype(np.float64)
+    e = np.empty_like(z)
+    F, H, B, D = model.F, model.H, model.B, model.D
+    inputs = model.n_inputs > 0
+    for k in range(n_samples):
+        Fk, Hk, Lk = step_matrix(F, k), step_matrix(H, k), step_matrix(gains, k)
+        ek = z[..., k, :] - x @ Hk.T
+        if inputs:
+            ek -= u[..., k, :] @ step_matrix(D, k).T
+        ek *= observed[..., k, :]
+        e[..., k, :] = ek
+        x = (x + ek @ Lk.T) @ Fk.T
+        if inputs:
+            x += u[..., k, :] @ step_matrix(B, k).T
     return e

@@ -15,7 +15,7 @@ import pytest
 import filterpy_noisecov.estimators._design_tv as design_tv
 from filterpy_noisecov import LinearModel, NoiseStructure, estimate, estimate_cm, simulate
 from filterpy_noisecov._autocovariance import AutocovarianceMap
-from filterpy_noisecov._gapped_filter import ObservedPattern, _stepped, gapped_innovations
+from filterpy_noisecov._innovations import ObservedPattern, _stepped, gapped_innovations
 from filterpy_noisecov.estimators import cm as cm_module
 from filterpy_noisecov.exceptions import DataError, IdentifiabilityError
 
@@ -327,3 +327,16 @@ def test_tune_from_innovations_of_a_filterpy_filter_that_skipped_updates():
     est = report.estimate
     np.testing.assert_allclose(est.theta, direct.theta, rtol=1e-9)
     assert np.all(np.abs(np.asarray(est.theta) - [0.5, 1.0]) < 4 * np.asarray(est.standard_errors))
+
+
+def test_default_lags_reach_a_slow_sensors_own_autocovariance():
+    from filterpy_noisecov.estimators._cm_gaps import pattern_lags
+
+    every_step = np.ones((1000, 2), bool)
+    assert pattern_lags(3, every_step) == 3
+    slow = every_step.copy()
+    slow[:, 1] = np.arange(1000) % 10 == 0  # pairs with itself only at lags 10, 20, ...
+    assert pattern_lags(3, slow) == 11
+    z = simulate(TWO, 0.4, [[0.5, 0.1], [0.1, 0.8]], 20_000, rng=14)
+    z[~np.tile(slow, (20, 1))] = np.nan
+    assert estimate_cm(TWO, z, filter_gain=TWO_GAIN).n_lags == 11

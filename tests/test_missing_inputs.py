@@ -22,7 +22,6 @@ from filterpy_noisecov import (
     estimate_statespace,
     simulate,
     tune,
-    tune_from_innovations,
 )
 from filterpy_noisecov._files import read_data
 from filterpy_noisecov._validation import (
@@ -297,25 +296,6 @@ def test_the_start_of_a_saver_whose_first_steps_are_missing():
     later = _saver_of_run(kf, z, gaps)  # without save_current: the first prior is predicted
     x0, P0 = _start_of_log(kf, later)
     np.testing.assert_allclose([x0[0], P0[0, 0]], [0.9 * 1.5, 0.81 * 4.0 + 1.0])
-
-
-def test_tune_from_innovations_refuses_the_zeros_of_skipped_updates():
-    z, gaps = scalar_log(200, 0.1, 7)
-    kf = _scalar_filter()
-    kf.K = np.array([[0.4]])
-    run = copy.deepcopy(kf)
-    saver = Saver(run)
-    for zk, gap in zip(z, gaps, strict=True):
-        run.predict_steadystate()
-        run.update_steadystate(None if gap else zk)
-        saver.save()
-    k = int(np.flatnonzero(gaps)[0])
-    assert np.all(saver.y[k] == 0)  # what filterpy records: not an innovation
-    with pytest.raises(
-        DataError,
-        match=rf"skipped {int(gaps.sum())} update\(s\) \(first at step {k}.*y = 0.*method='mle'",
-    ):
-        tune_from_innovations(kf, saver)
 
 
 def test_control_inputs_cannot_be_missing():

@@ -1,7 +1,7 @@
 """The correlation method on logs with missing samples and on time-varying models.
 
-The fixed-gain filter runs through the gaps (:mod:`filterpy_noisecov._gapped_filter`),
-the lag products are averaged over the pairs that exist, and the least-squares design
+The fixed-gain filter runs through the gaps (``_innovations.gapped_innovations``), the
+lag products are averaged over the pairs that exist, and the least-squares design
 is the matching time-varying one (:mod:`filterpy_noisecov.estimators._design_tv`), so the
 estimate is unbiased whatever the gap pattern. Standard errors come from batch means
 of the lag products (Bartlett's formula assumes a stationary, gap-free sequence).
@@ -20,9 +20,10 @@ import numpy as np
 import scipy.linalg
 
 from .._arguments import as_initial_state, as_inputs
+from .._autocovariance import MaskedLagSums, masked_lag_sums
 from .._gain import burn_in_for
-from .._gapped_filter import MaskedLagSums, ObservedPattern, gapped_innovations, masked_lag_sums
 from .._identifiability import factored_rank_test
+from .._innovations import ObservedPattern, gapped_innovations
 from .._linalg import FloatArray, project_psd, spectral_radius
 from .._model import LinearModel, ResolvedStructure
 from .._result import CMEstimate
@@ -35,6 +36,7 @@ from ._design import (
     default_n_lags,
     lag_zero_block,
 )
+from ._design_tv import expected_lag_sums
 from ._memo import _resolved
 from ._registry import Data
 from ._solve import check_constraint, solve_cm
@@ -112,6 +114,32 @@ def _observed_checks(pattern: ObservedPattern, n_lags: int, burn: int) -> None:
             f"{int(obs[run, :, channel].sum())} observed samples{where}: a dead or saturated "
             "sensor carries no noise to estimate; drop that output (its row of H)."
         )
+
+
+#: Longest first lag of a sensor's own autocovariance that the default lags reach for.
+MAX_PATTERN_LAG = 64
+#: A lag shows a sensor's own autocovariance when this share of its samples pair there.
+SEEN_SHARE = 0.25
+
+
+def pattern_lags(default: int, observed: np.ndarray) -> int:
+    """Default lags of a gapped log: the gap-free default, extended so that every output's
+    own autocovariance is seen at a lag other than 0 (a sensor reporting every 10th step
+    pairs with itself only at lags 10, 20, ...)."""
+    obs = observed.reshape(-1, *observed.shape[-2:])
+    n_samples = obs.shape[1]
+    per_output = obs.sum(axis=(0, 1)).astype(np.float64)
+    lags = default
+    unseen = np.ones(obs.shape[2], dtype=bool)
+    for j in range(1, min(MAX_PATTERN_LAG, n_samples // 4) + 1):
+        pairs = np.count_nonzero(obs[:, j:] & obs[:, :-j], axis=(0, 1))
+        seen = unseen & (pairs >= SEEN_SHARE * per_output)
+        if seen.any():
+            lags = max(lags, j + 1)
+            unseen &= ~seen
+        if not unseen.any():
+            break
+    return lags
 
 
 def observed_rms(pattern: ObservedPattern) -> float:
@@ -210,7 +238,10 @@ class GappedPass:
             pattern = ObservedPattern(pattern.observed, pattern.filled / scale)
             u, start = u / scale, start / scale
         base = first_steps(model)
-        lags = default_n_lags(base) if options.n_lags is None else int(recorded["n_lags"])
+        if options.n_lags is None:
+            lags = pattern_lags(default_n_lags(base), pattern.observed)
+        else:
+            lags = int(recorded["n_lags"])
         fixed_burn = (
             None if options.burn_in is None else check_count(options.burn_in, "burn_in", minimum=0)
         )
@@ -294,8 +325,6 @@ def estimate_from_sums(
     batch_errors: bool,
 ) -> CMEstimate:
     """Solve the time-varying least squares of each distinct gap pattern and stack the runs."""
-    from ._design_tv import expected_lag_sums
-
     single = observed.ndim == 2
     obs = observed[None] if single else observed
     runs = obs.shape[0]
@@ -305,7 +334,6 @@ def estimate_from_sums(
     cov = batch_means_covariance(sums).reshape(runs, C[0].size, C[0].size) if batch_errors else None
     Q_cols = np.concatenate([structure.Q.basis, structure.Q.offset[None]])
     R_cols = np.concatenate([structure.R.basis, structure.R.offset[None]])
-    k_q = structure.Q.basis.shape[0]
     groups = _pattern_groups(obs)
     results: list[tuple[np.ndarray, CMEstimate]] = []
     caught_all: list[warnings.WarningMessage] = []
@@ -313,29 +341,8 @@ def estimate_from_sums(
     leaders = np.array([members[0] for members in groups])
     expected_all = expected_lag_sums(model, gain, obs[leaders], Q_cols, R_cols, lags, burn)
     for group, members in enumerate(groups):
-        expected = expected_all[group]
-        n = counts[members[0]]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = np.where(n > 0, expected / np.maximum(n, 1.0), 0.0)  # (cols, lags, p, p)
-        matrix = np.delete(mean, [k_q, mean.shape[0] - 1], axis=0).reshape(mean.shape[0] - 2, -1).T
-        offset = mean[k_q] + mean[-1]
-        # A column at round-off level next to the others is a parameter the pattern hides
-        # (e.g. R[0,1] of sensors never observed together), not a weak one.
-        bounds = np.full(matrix.shape[1], float(np.linalg.norm(matrix, axis=0).max(initial=0.0)))
-        report, factor = factored_rank_test(
-            matrix, structure.names, rtol, bounds, symmetric_block=lag_zero_block(model.n_outputs)
-        )
-        if not report.identifiable:
-            raise _pattern_unidentifiable(report, structure, n_samples)
-        design = CMDesign(
-            matrix,
-            offset,
-            structure,
-            gain if gain.ndim == 2 else gain[0],
-            lags,
-            report,
-            model,
-            factor,
+        design = _pattern_design(
+            model, gain, expected_all[group], counts[members[0]], structure, lags, rtol, n_samples
         )
         data = np.where(counts[members] > 0, np.nan_to_num(C[members]), 0.0)
         if single:  # one log: an unbatched result
@@ -366,6 +373,35 @@ def estimate_from_sums(
         nan = np.full_like(np.asarray(est.parameter_covariance), np.nan)
         est = replace(est, parameter_covariance=nan)
     return replace(est, notes=est.notes + notes)
+
+
+def _pattern_design(
+    model: LinearModel,
+    gain: FloatArray,
+    expected: FloatArray,
+    counts: FloatArray,
+    structure: ResolvedStructure,
+    lags: int,
+    rtol: float,
+    n_samples: int,
+) -> CMDesign:
+    """The rank-tested design of one gap pattern from its expected lag sums (the columns
+    of the basis, then the known parts of Q and R last of each block)."""
+    k_q = structure.Q.basis.shape[0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(counts > 0, expected / np.maximum(counts, 1.0), 0.0)
+    matrix = np.delete(mean, [k_q, mean.shape[0] - 1], axis=0).reshape(mean.shape[0] - 2, -1).T
+    offset = mean[k_q] + mean[-1]
+    # A column at round-off level next to the others is a parameter the pattern hides
+    # (e.g. R[0,1] of sensors never observed together), not a weak one.
+    bounds = np.full(matrix.shape[1], float(np.linalg.norm(matrix, axis=0).max(initial=0.0)))
+    report, factor = factored_rank_test(
+        matrix, structure.names, rtol, bounds, symmetric_block=lag_zero_block(model.n_outputs)
+    )
+    if not report.identifiable:
+        raise _pattern_unidentifiable(report, structure, n_samples)
+    L0 = gain if gain.ndim == 2 else gain[0]
+    return CMDesign(matrix, offset, structure, L0, lags, report, model, factor)
 
 
 def _pattern_groups(obs: np.ndarray) -> list[np.ndarray]:

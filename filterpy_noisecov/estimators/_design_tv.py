@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-from .._gapped_filter import BoolArray, step_matrix
+from .._innovations import BoolArray, step_matrix
 from .._linalg import FloatArray
 from .._model import LinearModel
 
@@ -76,7 +76,7 @@ def expected_lag_sums(
     """
     single = observed.ndim == 2
     obs = observed[None] if single else observed
-    runs, n_samples, p = obs.shape
+    p = obs.shape[-1]
     n, g = model.n_states, model.n_noise
     c1, c2 = Q_basis.shape[0], R_basis.shape[0]
     cols = c1 + c2
@@ -84,7 +84,6 @@ def expected_lag_sums(
     R_cols = np.concatenate([np.zeros((c1, p, p)), R_basis])
     Q_cols = np.concatenate([Q_basis, np.zeros((c2, g, g))])
     varying = model.is_time_varying or gains.ndim == 3
-    F0, H0, G0, L0 = (step_matrix(m, 0) for m in (model.F, model.H, model.G, gains))
     # The recursion starts from a zero prediction-error covariance: the start of a real
     # log is unknown, the burn-in drops its transient, and a start that carried (Q, R)
     # (say the gap-free steady state) would hand the design information the gap pattern
@@ -92,63 +91,83 @@ def expected_lag_sums(
     P_start = np.zeros((cols, n, n))
     if not varying and n <= KRONECKER_MAX_STATES:
         out = _blocked_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, P_start)
-        return out[0] if single else out
-    # The gap-free steady state, which a long gap-free stretch jumps to once it is there.
-    A_full = F0 - F0 @ L0 @ H0
-    K_full = F0 @ L0
-    P_steady = _stationary(A_full, G0 @ Q_cols @ G0.T + K_full @ R_cols @ K_full.T)
-    Y_steady = _steady_lags(A_full, K_full, H0, P_steady, R_cols, n_lags)
-    lag0_steady = H0 @ P_steady @ H0.T + R_cols
+    else:
+        out = _stepped_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, P_start)
+    return out[0] if single else out
+
+
+class _Steady:
+    """The gap-free steady state of a time-invariant model, which a long gap-free stretch
+    jumps to once it is there: its state and the lag sums each of its steps adds."""
+
+    def __init__(
+        self, model: LinearModel, L: FloatArray, Q_cols: FloatArray, R_cols: FloatArray, lags: int
+    ) -> None:
+        F, H, G = model.F, model.H, model.G
+        A, K = F - F @ L @ H, F @ L
+        self.P = _stationary(A, G @ Q_cols @ G.T + K @ R_cols @ K.T)
+        self.Y = _steady_lags(A, K, H, self.P, R_cols, lags)
+        self.lag0 = H @ self.P @ H.T + R_cols
+        self.lags = np.einsum("ab,cjbd->cjad", H, self.Y)
+
+
+def _stepped_lag_sums(
+    model: LinearModel,
+    gains: FloatArray,
+    obs: BoolArray,
+    Q_cols: FloatArray,
+    R_cols: FloatArray,
+    n_lags: int,
+    burn_in: int,
+    P_start: FloatArray,
+) -> FloatArray:
+    """:func:`expected_lag_sums` one step at a time, vectorised over runs and columns (any
+    model: time-varying, or too many states for the blocked form)."""
+    runs, n_samples, p = obs.shape
+    n, cols = model.n_states, Q_cols.shape[0]
+    varying = model.is_time_varying or gains.ndim == 3
+    steady = None if varying else _Steady(model, gains, Q_cols, R_cols, n_lags)
     P = np.broadcast_to(P_start, (runs, cols, n, n)).copy()
     Y = np.zeros((runs, cols, max(n_lags - 1, 0), n, p))
     sums = np.zeros((runs, cols, n_lags, p, p))
     weights = obs.astype(np.float64)
-    full = np.asarray(obs.all(axis=(0, 2)))  # steps every run observes completely
-    stretch = _run_lengths(full)  # gap-free steps from k on
+    stretch = _run_lengths(np.asarray(obs.all(axis=(0, 2))))  # gap-free steps from k on
     k, checked = 0, -CHECK_EVERY
     while k < n_samples:
-        jumpable = (
-            not varying
+        if (
+            steady is not None
             and k >= burn_in + n_lags
             and stretch[k] >= MIN_JUMP
             and k - checked >= CHECK_EVERY
-        )
-        if jumpable:
+        ):
             checked = k
-        if jumpable and _at_steady(P, Y, P_steady, Y_steady):
-            # On the steady state and no gap ahead for `stretch[k]` steps: every step of the
-            # stretch adds the steady lags, and the state stays put.
-            count = float(stretch[k])
-            sums[:, :, 0] += count * lag0_steady
-            if n_lags > 1:
-                sums[:, :, 1:] += count * np.einsum("ab,cjbd->cjad", H0, Y_steady)
-            k += int(stretch[k])
-            continue
+            if _at_steady(P, Y, steady.P, steady.Y):
+                # No gap ahead for `stretch[k]` steps: each adds the steady lags, and the
+                # state stays put.
+                sums[:, :, 0] += float(stretch[k]) * steady.lag0
+                sums[:, :, 1:] += float(stretch[k]) * steady.lags
+                k += int(stretch[k])
+                continue
         Fk, Hk, Gk, Lk = (step_matrix(m, k) for m in (model.F, model.H, model.G, gains))
         m = weights[:, k, :]  # (runs, p)
         if k >= burn_in:
-            HP = Hk @ P
-            lag0 = HP @ Hk.T + R_cols
+            lag0 = Hk @ P @ Hk.T + R_cols
             sums[:, :, 0] += lag0 * (m[:, None, :, None] * m[:, None, None, :])
-            if n_lags > 1:
-                # Y^(j) holds pairs whose earlier sample is at k - j >= burn_in (zero otherwise).
-                sums[:, :, 1:] += (Hk @ Y) * m[:, None, None, :, None]
+            # Y^(j) holds pairs whose earlier sample is at k - j >= burn_in (zero otherwise).
+            sums[:, :, 1:] += (Hk @ Y) * m[:, None, None, :, None]
         KM = (Fk @ Lk) * m[:, None, :]  # (runs, n, p): F_k L_k M_k
         A = Fk - KM @ Hk  # (runs, n, n)
         AP = A[:, None] @ P
+        if n_lags > 2:
+            Y[:, :, 1:] = A[:, None, None] @ Y[:, :, :-1]
         if n_lags > 1:
-            if n_lags > 2:
-                Y[:, :, 1:] = A[:, None, None] @ Y[:, :, :-1]
-            if k >= burn_in:
-                new = AP @ Hk.T - KM[:, None] @ R_cols
-                Y[:, :, 0] = new * m[:, None, None, :]
-            else:
-                Y[:, :, 0] = 0.0
-        source = Gk @ Q_cols @ Gk.T
+            new = AP @ Hk.T - KM[:, None] @ R_cols
+            Y[:, :, 0] = new * m[:, None, None, :] if k >= burn_in else 0.0
         KMR = KM[:, None] @ R_cols  # (runs, cols, n, p)
-        P = AP @ np.swapaxes(A, -1, -2)[:, None] + source + KMR @ np.swapaxes(KM, -1, -2)[:, None]
+        P = AP @ np.swapaxes(A, -1, -2)[:, None] + Gk @ Q_cols @ Gk.T
+        P += KMR @ np.swapaxes(KM, -1, -2)[:, None]
         k += 1
-    return sums[0] if single else sums
+    return sums
 
 
 #: The Kronecker-form fast path (maps of size (n^2 + ...)^2) is used up to this many states.
