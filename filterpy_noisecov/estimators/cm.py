@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any, ClassVar, cast
 
 import numpy as np
@@ -250,14 +251,8 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     for need in (model.require_discrete, model.require_noise_inputs):
         need("the correlation method")
     o = options
-    z = as_time_series(
-        data.measurements,
-        "measurements",
-        model.n_outputs,
-        channel_name="n_outputs",
-        allow_missing=True,
-    )
-    gapped = model.is_time_varying or bool(np.isnan(z).any())
+    z, missing = _measurements(model, data)
+    gapped = model.is_time_varying or missing
     one_pass: _Pass | GappedPass
     if gapped:  # the time-varying design of the gap pattern (or of the model)
         start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2])
@@ -295,6 +290,21 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         tolerance,
         start_covariances,
     )
+
+
+def _measurements(model: LinearModel, data: Data) -> tuple[FloatArray, bool]:
+    """The measurement log, and whether it misses entries (NaN, None or masked).
+
+    A complete log is read exactly as before missing data were supported (and as
+    cheaply: one finite check); only a log the strict reading refuses is read again with
+    its missing entries as NaN (which still refuses infinities and bad shapes).
+    """
+    read = partial(as_time_series, data.measurements, "measurements", model.n_outputs)
+    try:
+        return read(channel_name="n_outputs"), False
+    except DataError:
+        z = read(channel_name="n_outputs", allow_missing=True)
+        return z, bool(np.isnan(z).any())
 
 
 def _recorded_options(
