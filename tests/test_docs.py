@@ -89,6 +89,29 @@ def test_tutorial4_runs_without_statsmodels(tmp_path):
     assert "LR test" in out and _is_png(tmp_path / "tutorial4_nile.png")
 
 
+def test_tutorial5_tunes_through_dropouts_and_a_slow_sensor(tmp_path):
+    out = _run("tutorial5_missing.py", tmp_path)
+    assert "GPS in 4732 (268 steps of dropouts), fix in 500, nothing in 240" in out
+    assert "converged" in out and "NOT converged" not in out
+    lines = out.splitlines()
+    before, after = (line for line in lines if line.lstrip().startswith(("before:", "after:")))
+    assert "(NOT white)" in before and "(white)" in after
+    assert "innovations observed" in before and "innovations observed" in after
+    estimates = [line.split() for line in lines if "  truth " in line]
+    assert [e[0] for e in estimates] == ["var", "R[0,0]", "R[1,1]", "R[2,2]", "R[3,3]"]
+    for _, value, se, _, truth in estimates:  # within 3 standard errors of the truth
+        assert abs(float(value) - float(truth)) < 3 * float(se.strip("()"))
+    assert "written back: Q = Q_discrete_white_noise(var=" in out and "): True" in out
+    table = lines.index("position RMSE on a fresh log (m):   all steps   GPS dropouts")
+    rows = lines[table + 1 : table + 4]
+    rmse = {row[:33].strip(): [float(v) for v in row[33:].split()] for row in rows}
+    assert list(rmse) == ["guessed", "tuned", "true Q, R"]
+    assert rmse["tuned"][0] < 0.8 * rmse["guessed"][0]  # all steps
+    assert rmse["tuned"][1] < 0.8 * rmse["guessed"][1]  # in the GPS dropouts
+    assert rmse["tuned"][0] < 1.05 * rmse["true Q, R"][0]
+    assert _is_png(tmp_path / "tutorial5_missing.png")
+
+
 @pytest.mark.parametrize(
     "name",
     [
@@ -96,6 +119,7 @@ def test_tutorial4_runs_without_statsmodels(tmp_path):
         "tutorial1_whiteness.png",
         "tutorial2_estimate.png",
         "tutorial4_nile.png",
+        "tutorial5_missing.png",
         "accuracy_vs_n.png",
         "time_vs_n.png",
     ],
