@@ -340,3 +340,48 @@ def test_default_lags_reach_a_slow_sensors_own_autocovariance():
     z = simulate(TWO, 0.4, [[0.5, 0.1], [0.1, 0.8]], 20_000, rng=14)
     z[~np.tile(slow, (20, 1))] = np.nan
     assert estimate_cm(TWO, z, filter_gain=TWO_GAIN).n_lags == 11
+
+
+def _slow_precise_fix(n_samples: int, rng: int):
+    """A 2-D tracker: a position sensor with dropouts and a 40x more precise fix that
+    reports every 10th step (the case where the gap-free gain diverges through the gaps)."""
+    dt = 0.1
+    F = np.kron(np.eye(2), [[1.0, dt], [0.0, 1.0]])
+    H = np.vstack([np.eye(4)[[0, 2]]] * 2)
+    model = LinearModel(F, H, G=np.kron(np.eye(2), [[dt**2 / 2], [dt]]))
+    z = simulate(model, 0.5 * np.eye(2), np.diag([2.0, 2.0, 0.05, 0.05]), n_samples, rng=rng)
+    z[300:360, :2] = np.nan
+    z[np.arange(n_samples) % 10 != 0, 2:] = np.nan
+    return model, z
+
+
+def test_a_gain_unstable_on_the_gap_pattern_is_refused_clearly():
+    from filterpy_noisecov import steady_state_gain
+    from filterpy_noisecov.exceptions import UnstableFilterError
+
+    model, z = _slow_precise_fix(2000, 15)
+    gain = steady_state_gain(model, 5 * np.eye(2), np.diag([2, 2, 5e-4, 5e-4])).filter_gain
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(UnstableFilterError, match=r"not stable on this gap pattern.*'mle'"):
+            estimate_cm(model, z, filter_gain=gain, structure=NoiseStructure(R="diagonal"))
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)]
+
+
+def test_guesses_give_a_gain_per_reporting_share():
+    """The same guesses: the gain of R0 scaled by how often each output reports is stable
+    through the gaps, where the gap-free gain of the same R0 is not."""
+    from filterpy_noisecov import steady_state_gain
+    from filterpy_noisecov.exceptions import UnstableFilterError
+
+    model, z = _slow_precise_fix(3000, 16)
+    Q0, R0 = 5 * np.eye(2), np.diag([2, 2, 5e-4, 5e-4])
+    structure = NoiseStructure(R="diagonal")
+    with pytest.raises(UnstableFilterError):
+        gain = steady_state_gain(model, Q0, R0).filter_gain
+        estimate_cm(model, z, filter_gain=gain, structure=structure)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a short log for the fix: the point is stability
+        est = estimate_cm(model, z, Q0=Q0, R0=R0, structure=structure)
+    assert "reporting share" in est.variant
+    assert np.all(np.isfinite(est.R)) and np.all(np.isfinite(est.standard_errors))

@@ -543,3 +543,15 @@ def test_numeric_options_are_checked():
             estimate(model, z, method="mle", **bad)
     with pytest.raises(CovarianceError, match="undefined"):
         log_likelihood(model, 0.0, 0.0, z)
+
+
+def test_an_output_never_observed_twice_in_a_row_raises_no_numpy_warning():
+    import warnings
+
+    model = LinearModel([[0.9]], [[1.0], [1.0]])
+    z = simulate(model, [[0.5]], np.eye(2), 400, rng=0)
+    z[1::2, 1] = np.nan
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        estimate(model, z, method="mle", Q0=[[1.0]], R0=np.eye(2))
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)]

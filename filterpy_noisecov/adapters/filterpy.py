@@ -271,7 +271,10 @@ def _rows(items: Any, dim: int, name: str) -> FloatArray:
             raise DimensionError(
                 f"{name}[{k}] has {row.size} value(s) (shape {np.shape(item)}) but each "
                 f"measurement needs {dim} (a ({dim}, 1) column, a row of {dim}, or None for a "
-                "missing step)."
+                "missing step); a step where only some sensors reported is a full vector with "
+                "NaN for the others (a Saver of a filter updated with a smaller H and R records "
+                "only the reported part: pass your sensors' log as an (N, "
+                f"{dim}) array with NaN instead)."
             )
         rows.append(row)
     if not rows:

@@ -29,7 +29,7 @@ from .._model import LinearModel, ResolvedStructure
 from .._result import CMEstimate
 from .._validation import check_count, data_scale
 from .._warnings import warn
-from ..exceptions import DataError, IdentifiabilityError, ModelError
+from ..exceptions import DataError, IdentifiabilityError, ModelError, UnstableFilterError
 from ._design import (
     CMDesign,
     check_rank_rtol,
@@ -279,7 +279,9 @@ class GappedPass:
                 f"{2 * lags}; use a longer log or fewer lags."
             )
         _observed_checks(pattern, lags, burn)
-        e = gapped_innovations(model, pattern, gain, self.u, self.start)
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = gapped_innovations(model, pattern, gain, self.u, self.start)
+        _check_stable_innovations(e, pattern)
         memory = burn_in_for(closed0, n_samples, cap=n_samples)
         n_batches = max(n_batches_for(memory, n_samples - burn, lags), 1)
         sums = masked_lag_sums(e, pattern.observed, lags, burn, n_batches)
@@ -339,7 +341,9 @@ def estimate_from_sums(
     caught_all: list[warnings.WarningMessage] = []
     rtol = check_rank_rtol(used["rank_rtol"])
     leaders = np.array([members[0] for members in groups])
-    expected_all = expected_lag_sums(model, gain, obs[leaders], Q_cols, R_cols, lags, burn)
+    with np.errstate(over="ignore", invalid="ignore"):
+        expected_all = expected_lag_sums(model, gain, obs[leaders], Q_cols, R_cols, lags, burn)
+    _check_stable_on_pattern(expected_all, counts, n_samples)
     for group, members in enumerate(groups):
         design = _pattern_design(
             model, gain, expected_all[group], counts[members[0]], structure, lags, rtol, n_samples
@@ -373,6 +377,51 @@ def estimate_from_sums(
         nan = np.full_like(np.asarray(est.parameter_covariance), np.nan)
         est = replace(est, parameter_covariance=nan)
     return replace(est, notes=est.notes + notes)
+
+
+#: Expected lag covariances beyond this size mean the filter diverges through the gaps.
+MAX_EXPECTED = 1e100
+
+
+#: Innovations this many times the data's RMS mean the filter diverges through the gaps.
+MAX_INNOVATION_RATIO = 1e50
+
+_UNSTABLE = (
+    "the innovation filter is not stable on this gap pattern: its gain, fit for outputs "
+    "that report at every step, lets the prediction error grow through the gaps ({what}); "
+    "pass Q0, R0 (the gain then accounts for how often each output reports), a filter_gain "
+    "that is stable with the sensors that report most, or use method='mle'."
+)
+
+
+def _check_stable_innovations(e: FloatArray, pattern: ObservedPattern) -> None:
+    """Refuse innovations that overflow or dwarf the data: the filter diverged."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        worst = float(np.max(np.abs(e), initial=0.0))
+    size = max(observed_rms(pattern), np.finfo(float).tiny)
+    if np.isfinite(worst) and worst <= MAX_INNOVATION_RATIO * size:
+        return
+    what = (
+        "its innovations overflow"
+        if not np.isfinite(worst)
+        else (f"its innovations reach {worst:.3g}, {worst / size:.2g} times the data's RMS")
+    )
+    raise UnstableFilterError(_UNSTABLE.format(what=what))
+
+
+def _check_stable_on_pattern(expected: FloatArray, counts: FloatArray, n_samples: int) -> None:
+    """Refuse a gain whose filter diverges on the gap pattern (its expected covariances
+    overflow or explode): no estimate can come from innovations that grow without bound."""
+    with np.errstate(invalid="ignore"):
+        worst = float(np.max(np.abs(expected), initial=0.0))
+    if np.isfinite(worst) and worst <= MAX_EXPECTED * max(float(counts.max(initial=1.0)), 1.0):
+        return
+    what = (
+        "its expected covariance overflows"
+        if not np.isfinite(worst)
+        else f"its expected covariance reaches {worst:.3g} over {n_samples} samples"
+    )
+    raise UnstableFilterError(_UNSTABLE.format(what=what))
 
 
 def _pattern_design(
@@ -432,7 +481,7 @@ def _pattern_unidentifiable(
         "(n_lags=...), or use a log where every output is observed often enough.",
         report=report,
         hints=(),
-        context={"structure": structure},
+        context={},  # the adapters reword only the errors of the gap-free design
     )
 
 

@@ -44,8 +44,14 @@ def refined(
     max_iterations: int,
     tolerance: float,
     start: tuple[FloatArray, FloatArray] | None,
+    measurement_share: FloatArray | None = None,
 ) -> CMEstimate:
     """Re-estimate with the gain of each estimate until it stops moving (see estimate_cm).
+
+    ``measurement_share`` (a log with missing samples: the share of samples each output
+    reports) scales each pass's ``R`` by ``1 / share`` before its gain is computed (see
+    :func:`share_scaled`), so that a rarely reporting sensor does not get the gain of one
+    that reports at every step.
 
     The gain of the next pass is the usable filter (R floored, stability
     margin, see :mod:`filterpy_noisecov._gain`) of ``Q_mean + 0.01 Q_prev`` and
@@ -81,7 +87,11 @@ def refined(
         R_next = np.asarray(R_mean) if R_prev is None else R_mean + GAIN_MEMORY * R_prev
         try:
             usable = usable_filter(
-                model, Q_next, R_next, n_samples=est.n_samples, q_scale=_q_scale(est)
+                model,
+                Q_next,
+                share_scaled(R_next, measurement_share),
+                n_samples=est.n_samples,
+                q_scale=_q_scale(est),
             )
         except NoiseCovError:
             break  # keep the last estimate; the loop did not converge
@@ -104,6 +114,21 @@ def refined(
         refinement_converged=converged,
         pass_history=tuple(history),
     )
+
+
+def share_scaled(R: FloatArray, share: FloatArray | None) -> FloatArray:
+    """``D^-1/2 R D^-1/2`` with ``D = diag(share)``: the measurement noise per unit of
+    information of outputs that report a share of the time (``R`` itself for None).
+
+    A sensor that reports every 10th step with variance ``r`` carries the information of
+    one with variance ``10 r`` at every step; the steady-state gain of the scaled ``R``
+    suits the filter that runs through the gaps (the gain of the unscaled one can make it
+    unstable: a precise, rare sensor would get a gain fit for a precise, constant one).
+    """
+    if share is None:
+        return R
+    root = 1.0 / np.sqrt(np.maximum(share, 1e-12))
+    return np.asarray(R * root[:, None] * root[None, :])
 
 
 def _q_scale(est: CMEstimate) -> float:

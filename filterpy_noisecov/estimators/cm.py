@@ -64,6 +64,7 @@ from ._refine import (
     check_refine,
     check_tolerance,
     refined,
+    share_scaled,
 )
 from ._registry import (
     Data,
@@ -254,8 +255,10 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     z, missing = _measurements(model, data)
     gapped = model.is_time_varying or missing
     one_pass: _Pass | GappedPass
+    share = None
     if gapped:  # the time-varying design of the gap pattern (or of the model)
-        start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2])
+        share = _reporting_share(z)
+        start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2], share)
         refining = check_refine(o.refine, z.ndim == 3)
         _check_refinement_options(o, refining)
         recorded = _recorded_options(model, data, o, refining, None)
@@ -289,6 +292,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         max_iterations,
         tolerance,
         start_covariances,
+        share,
     )
 
 
@@ -328,16 +332,28 @@ def _recorded_options(
     }
 
 
+def _reporting_share(z: FloatArray) -> FloatArray:
+    """The share of samples in which each output reports, ``(p,)`` (over all runs)."""
+    observed = ~np.isnan(z.reshape(-1, z.shape[-1]))
+    return np.asarray(observed.mean(axis=0))
+
+
 def _gapped_gain(
-    model: LinearModel, o: CMOptions, n_samples: int
+    model: LinearModel, o: CMOptions, n_samples: int, share: FloatArray | None
 ) -> tuple[FloatArray, str, tuple[str, ...]]:
     """The innovation filter's gain for a gapped log or a time-varying model.
 
-    A time-invariant model takes the gap-free choice (the gain is the same; the filter
-    masks it through the gaps). A time-varying one takes a given constant gain as it is,
-    or the Kalman gains of ``Q0``, ``R0`` along the model (one per step).
+    A time-invariant model takes a given gain as it is, or the steady-state gain of
+    ``Q0`` and ``R0`` scaled by each output's reporting share
+    (:func:`~filterpy_noisecov.estimators._refine.share_scaled`; the filter masks the gain
+    through the gaps). A time-varying one takes a given constant gain, or the Kalman
+    gains of ``Q0``, ``R0`` along the model (one per step).
     """
     if not model.is_time_varying:
+        if o.filter_gain is None and o.R0 is not None and share is not None:
+            R0 = share_scaled(as_covariance(o.R0, "R0", model.n_outputs), share)
+            L, _, notes = resolve_gain(model, None, o.Q0, R0, n_samples)
+            return L, "steady-state gain of Q0, R0 (R0 per reporting share)", notes
         return resolve_gain(model, o.filter_gain, o.Q0, o.R0, n_samples)
     if o.filter_gain is not None:
         if o.Q0 is not None or o.R0 is not None:

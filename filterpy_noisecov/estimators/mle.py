@@ -893,7 +893,9 @@ def _warn_far_start(problem: _Problem) -> None:
     if problem.initialization == "diffuse":
         return  # the diffuse directions take any start; the rest is stationary
     z = problem.z
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        # An output never observed twice in a row has no step to average (NaN, no warning).
+        warnings.simplefilter("ignore", RuntimeWarning)
         steps = 0.5 * np.nanmean(np.diff(z, axis=1) ** 2, axis=1)  # (runs, p)
         if problem.P0 is not None:
             H = problem.model.at(0)[1]
