@@ -261,6 +261,7 @@ def as_time_series(
     *,
     channel_name: str,
     allow_missing: bool = False,
+    check_values: bool = True,
 ) -> FloatArray:
     """Return measurements/inputs as ``(n_samples, c)`` or ``(n_runs, n_samples, c)``.
 
@@ -271,6 +272,8 @@ def as_time_series(
     only infinities are refused. Inputs (``channel_name="n_inputs"``) are
     never missing.
     A float64 array is not copied: the result is a read-only view of it.
+    ``check_values=False`` leaves the values unchecked, for a caller that checks them in
+    a pass over the data it makes anyway.
     """
     array = as_float_array(value, name, copy=False, allow_missing=allow_missing)
     if array.ndim == 1 and n_channels == 1:
@@ -287,6 +290,8 @@ def as_time_series(
         raise DataError(f"{name} holds a batch of 0 runs; pass at least one log.")
     if array.shape[-2] == 0:
         raise DataError(f"{name} holds 0 samples; pass a log.")
+    if not check_values:  # the caller checks the values in a pass it makes anyway
+        return array
     if allow_missing:
         if any(np.isinf(b).any() for b in _time_blocks(array.reshape(-1, *array.shape[-2:]))):
             raise _non_finite_error(array, name, channel_name)

@@ -252,11 +252,10 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     for need in (model.require_discrete, model.require_noise_inputs):
         need("the correlation method")
     o = options
-    z, missing = _measurements(model, data)
-    gapped = model.is_time_varying or missing
+    z, rms = _measurements(model, data)
     one_pass: _Pass | GappedPass
     share = None
-    if gapped:  # the time-varying design of the gap pattern (or of the model)
+    if rms is None or model.is_time_varying:  # the time-varying design of the gaps (or model)
         share = _reporting_share(z)
         start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2], share)
         refining = check_refine(o.refine, z.ndim == 3)
@@ -266,7 +265,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     else:
         start_gain, gain_source, notes = resolve_gain(model, o.filter_gain, o.Q0, o.R0, z.shape[-2])
         check_informative(z, "measurements")
-        one_pass = _Pass.of(model, data, z, o)
+        one_pass = _Pass.of(model, data, z, o, rms)
     if not one_pass.refining:
         est = one_pass(start_gain, gain_source)
         if o.filter_gain is None and z.ndim == 2:
@@ -296,19 +295,21 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     )
 
 
-def _measurements(model: LinearModel, data: Data) -> tuple[FloatArray, bool]:
-    """The measurement log, and whether it misses entries (NaN, None or masked).
+def _measurements(model: LinearModel, data: Data) -> tuple[FloatArray, float | None]:
+    """The measurement log and, when it misses no entry, its RMS (None: NaN, None or
+    masked entries are missing samples).
 
-    A complete log is read exactly as before missing data were supported (and as
-    cheaply: one finite check); only a log the strict reading refuses is read again with
-    its missing entries as NaN (which still refuses infinities and bad shapes).
+    One pass over the values: the RMS, which is finite exactly when every value is
+    (it is scaled where squares would overflow); only a log for which it is not is looked
+    at again, for missing entries (NaN) or infinities (refused).
     """
     read = partial(as_time_series, data.measurements, "measurements", model.n_outputs)
-    try:
-        return read(channel_name="n_outputs"), False
-    except DataError:
-        z = read(channel_name="n_outputs", allow_missing=True)
-        return z, bool(np.isnan(z).any())
+    z = read(channel_name="n_outputs", allow_missing=True, check_values=False)
+    rms = root_mean_square(z)
+    if np.isfinite(rms):
+        return z, rms
+    read(channel_name="n_outputs", allow_missing=True)  # refuses infinities, names them
+    return z, None
 
 
 def _recorded_options(
@@ -391,11 +392,11 @@ class _Pass:
     recorded: dict[str, Any]
 
     @classmethod
-    def of(cls, model: LinearModel, data: Data, z: FloatArray, o: CMOptions) -> _Pass:
-        """Check the inputs and the options, and scale data near the ends of float64."""
+    def of(cls, model: LinearModel, data: Data, z: FloatArray, o: CMOptions, rms: float) -> _Pass:
+        """Check the inputs and the options, and scale data near the ends of float64
+        (``rms``: the measurements' RMS, which both checks below need)."""
         u = as_inputs(model, data.inputs, z)
         start = as_initial_state(model, data.x0, z.shape[:-2])
-        rms = root_mean_square(z)  # once: both checks below need it
         _check_start(model, z, u, start, rms)
         scale = data_scale(z, rms)
         if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
