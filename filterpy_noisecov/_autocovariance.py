@@ -95,6 +95,11 @@ def sample_autocovariance(
             "then left out of every lag product)."
         )
     missing = np.isnan(kept)
+    if missing.all():
+        raise DataError(
+            f"innovations has no observed value after burn_in = {burn_in} (all NaN); pass "
+            "a log with innovations."
+        )
     if missing.any():  # the average over the pairs that exist
         pattern = ObservedPattern.of(kept)
         scale = data_scale(pattern.filled, float(np.sqrt(np.mean(kept[~missing] ** 2))))
@@ -388,8 +393,11 @@ def masked_lag_sums(
 ) -> MaskedLagSums:
     """Lag sums of innovations ``e`` (zero at missing entries) over the observed pairs.
 
-    The pairs of each lag are cut into ``n_batches`` equal runs of consecutive earlier
-    samples (the last one shorter), each summed by one small matrix product.
+    The pairs of each lag are cut into ``n_batches`` runs of consecutive earlier samples
+    holding about as many observed samples each: of equal length (one small matrix product
+    per batch) when that balances them, else cut where the observed samples are (a log
+    whose data bunch in time would otherwise leave batches empty and understate the
+    spread of the batch means).
     """
     n_samples = e.shape[-2]
     weights = observed.astype(np.float64)
@@ -398,17 +406,55 @@ def masked_lag_sums(
     batch_counts = np.zeros_like(batch_sums)
     n_pairs0 = max(n_samples - burn_in, 0)
     length = max(-(-n_pairs0 // n_batches), 1)  # pairs per batch (lag 0; fewer at lag j)
+    edges = _balanced_edges(observed, burn_in, n_batches, length)
     for j in range(n_lags):
         pairs = n_samples - burn_in - j
         if pairs <= 0:
             continue
         for values, out in ((e, batch_sums), (weights, batch_counts)):
-            later = _batched(values[..., burn_in + j :, :], n_batches, length)
-            earlier = _batched(values[..., burn_in : n_samples - j, :], n_batches, length)
-            out[..., j, :, :] = np.swapaxes(later, -1, -2) @ earlier
+            later, earlier = values[..., burn_in + j :, :], values[..., burn_in : n_samples - j, :]
+            if edges is None:
+                products = np.swapaxes(_batched(later, n_batches, length), -1, -2)
+                out[..., j, :, :] = products @ _batched(earlier, n_batches, length)
+            else:
+                out[..., j, :, :] = _summed_between(later, earlier, edges)
     return MaskedLagSums(
         batch_sums.sum(axis=-4), batch_counts.sum(axis=-4), batch_sums, batch_counts
     )
+
+
+def _balanced_edges(
+    observed: BoolArray, burn_in: int, n_batches: int, length: int
+) -> np.ndarray | None:
+    """First earlier samples (after the burn-in) of batches with equal numbers of samples
+    of the least observed output, or None when batches of equal length are balanced within
+    a factor of two."""
+    per_output = observed.reshape(-1, *observed.shape[-2:])[:, burn_in:].sum(axis=0)
+    if per_output.size == 0:
+        return None
+    seen = per_output[:, int(np.argmin(per_output.sum(axis=0)))]
+    if seen.size == 0 or n_batches == 1:
+        return None
+    total = np.cumsum(seen)
+    per_batch = np.add.reduceat(seen, np.arange(0, seen.size, length))
+    if per_batch.min() >= 0.5 * per_batch.mean():
+        return None
+    targets = total[-1] * np.arange(n_batches) / n_batches
+    return np.asarray(np.searchsorted(total, targets, side="right"))
+
+
+def _summed_between(later: FloatArray, earlier: FloatArray, edges: np.ndarray) -> FloatArray:
+    """``sum later[k] earlier[k]^T`` over the pairs of each batch (batches start at the
+    sorted ``edges``; an empty batch, or one past the last pair, sums to zero)."""
+    products = later[..., :, None] * earlier[..., None, :]  # (..., pairs, p, p)
+    out = np.zeros((*products.shape[:-3], edges.size, *products.shape[-2:]))
+    inside = int(np.count_nonzero(edges < products.shape[-3]))
+    if inside:
+        sums = np.add.reduceat(products, edges[:inside], axis=-3)
+        empty = np.append(edges[1:inside] <= edges[: inside - 1], False)  # equal next start
+        sums[..., empty, :, :] = 0.0
+        out[..., :inside, :, :] = sums
+    return out
 
 
 def _batched(values: FloatArray, n_batches: int, length: int) -> FloatArray:

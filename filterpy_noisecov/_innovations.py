@@ -142,22 +142,14 @@ class ObservedPattern:
 
     @classmethod
     def of(cls, z: FloatArray) -> ObservedPattern:
+        """The pattern of a log whose missing entries are NaN."""
         observed = ~np.isnan(z)
         return cls(observed, np.where(observed, z, 0.0))
-
-    @property
-    def any_missing(self) -> bool:
-        return not bool(self.observed.all())
 
     @property
     def n_observed(self) -> int:
         """Observed scalar entries (all runs)."""
         return int(np.count_nonzero(self.observed))
-
-    def same_for_all_runs(self) -> bool:
-        """True for one log, or a batch whose runs all miss the same entries."""
-        obs = self.observed
-        return obs.ndim == 2 or bool(np.all(obs == obs[:1]))
 
 
 def step_matrix(matrix: FloatArray, k: int) -> FloatArray:
@@ -253,6 +245,7 @@ def _superposed_on(
         u = np.concatenate([u, np.zeros((*u.shape[:-1], outside.size))], axis=-1)
     else:
         aug = model
+        u = np.array(u)  # written below (the caller's may be a read-only view)
     slot = np.full(model.n_outputs, -1)
     slot[outside] = model.n_inputs + np.arange(outside.size)
     lead = z.shape[:-2]

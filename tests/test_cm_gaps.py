@@ -13,7 +13,14 @@ import numpy as np
 import pytest
 
 import filterpy_noisecov.estimators._design_tv as design_tv
-from filterpy_noisecov import LinearModel, NoiseStructure, estimate, estimate_cm, simulate
+from filterpy_noisecov import (
+    LinearModel,
+    NoiseStructure,
+    estimate,
+    estimate_cm,
+    innovations,
+    simulate,
+)
 from filterpy_noisecov._autocovariance import AutocovarianceMap
 from filterpy_noisecov._innovations import ObservedPattern, _stepped, gapped_innovations
 from filterpy_noisecov.estimators import cm as cm_module
@@ -385,3 +392,86 @@ def test_guesses_give_a_gain_per_reporting_share():
         est = estimate_cm(model, z, Q0=Q0, R0=R0, structure=structure)
     assert "reporting share" in est.variant
     assert np.all(np.isfinite(est.R)) and np.all(np.isfinite(est.standard_errors))
+
+
+def test_known_inputs_with_gaps():
+    """Inputs arrive as a read-only view: the gapped filter must not write into it."""
+    model = LinearModel([[0.9]], [[1.0]], B=[[1.0]])
+    u = np.ones((40_000, 1))
+    z = simulate(model, 1.0, 1.0, 40_000, inputs=u, rng=0)
+    z[::10] = np.nan
+    est = estimate_cm(model, z, inputs=u, filter_gain=[[0.3]])
+    assert np.all(np.abs(np.asarray(est.theta) - [1.0, 1.0]) < 4 * np.asarray(est.standard_errors))
+    e = innovations(model, z, filter_gain=[[0.3]], inputs=u)
+    assert np.isnan(e[::10]).all() and np.isfinite(e[1::10]).all()
+
+
+def test_a_sensor_that_comes_online_late():
+    """A leading gap: the default burn-in counts from the first observation (the start-up
+    transient decays only while the filter corrects)."""
+    cv = LinearModel([[1.0, 1.0], [0.0, 1.0]], [[1.0, 0.0]], G=[[0.5], [1.0]])
+    z = simulate(cv, 0.01, 1.0, 3000, n_runs=200, x0=[100.0, 1.0], rng=0)
+    z[:, :20] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = estimate_cm(cv, z, Q0=0.01, R0=1.0, constraint="none")
+    assert est.burn_in > 20
+    theta = np.asarray(est.theta)
+    z_scores = (theta.mean(axis=0) - [0.01, 1.0]) / (theta.std(axis=0) / np.sqrt(200))
+    assert np.all(np.abs(z_scores) < 4), z_scores
+
+
+def test_data_bunched_in_time_get_no_collapsed_standard_errors():
+    """Batches hold equal numbers of observations, and too few observed batches give no
+    standard errors (NaN) rather than tiny ones."""
+    z = simulate(TWO, 1.0, np.diag([1.0, 0.5]), 4000, n_runs=100, rng=7)
+    z[:, :3000] = np.nan  # only the last 1000 samples observed
+    z[:, 3000:3500, 1] = np.nan  # and the second output only in the last 500
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = estimate_cm(
+            TWO,
+            z,
+            Q0=1.0,
+            R0=np.diag([1.0, 0.5]),
+            constraint="none",
+            structure=NoiseStructure(R="diagonal"),
+        )
+    theta, se = np.asarray(est.theta), np.asarray(est.standard_errors)
+    ratio = np.nanmean(se, axis=0) / theta.std(axis=0, ddof=1)
+    assert np.all(np.abs(ratio - 1) < 0.3), ratio
+    z[:, :3990] = np.nan  # 10 samples: no batch means
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        short = estimate_cm(TWO, z[:2], filter_gain=TWO_GAIN, n_lags=2, burn_in=0)
+    assert np.all(np.isnan(short.standard_errors))
+    assert any("too short for batch-means standard errors" in n for n in short.notes)
+
+
+def test_identifiability_with_gaps_does_not_depend_on_units():
+    g = 1e-5
+    model = LinearModel([[0.9]], [[1.0]], G=[[g]])
+    z = simulate(model, 1 / g**2, 1.0, 20_000, rng=0)
+    z[::10] = np.nan
+    est = estimate_cm(model, z, Q0=1 / g**2, R0=1.0)
+    assert abs(float(est.Q[0, 0]) * g * g - 1.0) < 4 * float(est.standard_errors[0]) * g * g
+
+
+def test_time_varying_model_checks():
+    from filterpy_noisecov.exceptions import UnstableFilterError
+
+    N = 500
+    model = LinearModel(np.full((N - 1, 1, 1), 0.9), [[1.0]])
+    z = np.random.default_rng(0).standard_normal((N, 1))
+    with pytest.raises(DataError, match="the time-varying model has 499 steps but"):
+        estimate_cm(model, z, Q0=1.0, R0=1.0)
+    unstable = LinearModel(np.full((N, 1, 1), 1.1), [[1.0]])
+    with pytest.raises(UnstableFilterError, match="first step's F - F L H unstable"):
+        estimate_cm(unstable, z, filter_gain=0.0)
+
+
+def test_sample_autocovariance_of_no_observed_innovation():
+    from filterpy_noisecov import sample_autocovariance
+
+    with pytest.raises(DataError, match="innovations has no observed value"):
+        sample_autocovariance(np.full((20, 1), np.nan), 2)

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.linalg
 
 from .._arguments import as_initial_state, as_inputs
-from .._autocovariance import MaskedLagSums, masked_lag_sums
+from .._autocovariance import AutocovarianceMap, MaskedLagSums, masked_lag_sums
 from .._gain import burn_in_for
 from .._identifiability import factored_rank_test
 from .._innovations import ObservedPattern, gapped_innovations
@@ -30,6 +30,7 @@ from .._result import CMEstimate
 from .._validation import check_count, data_scale
 from .._warnings import warn
 from ..exceptions import DataError, IdentifiabilityError, ModelError, UnstableFilterError
+from ._cm_checks import check_start, warn_capped_burn_in
 from ._design import (
     CMDesign,
     check_rank_rtol,
@@ -37,7 +38,7 @@ from ._design import (
     lag_zero_block,
 )
 from ._design_tv import expected_lag_sums
-from ._memo import _resolved
+from ._memo import _resolved, gain_facts
 from ._registry import Data
 from ._solve import check_constraint, solve_cm
 
@@ -63,13 +64,38 @@ def first_steps(model: LinearModel) -> LinearModel:
     )
 
 
+def check_model_length(model: LinearModel, n_samples: int) -> None:
+    """Refuse a time-varying model with fewer steps than the log has samples."""
+    if model.is_time_varying and (model.n_steps or 0) < n_samples:
+        raise DataError(
+            f"the time-varying model has {model.n_steps} steps but measurements has "
+            f"{n_samples} samples: give F_k, H_k, ... for every sample."
+        )
+
+
 def time_varying_gains(model: LinearModel, Q0: FloatArray, R0: FloatArray, n: int) -> FloatArray:
-    """Filter-form Kalman gains ``L_k`` of the guesses along a time-varying model, ``(N, n, p)``.
+    """Filter-form Kalman gains of guesses along a time-varying model.
 
     The Riccati recursion starts at step 0's steady state when it exists (else at
     ``G Q0 G^T`` plus the identity) and runs with every output observed; the gapped
     filter masks the gain where entries are missing.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Time-varying, with at least ``n`` steps.
+    Q0 : (g, g) ndarray
+    R0 : (p, p) ndarray
+        Positive definite.
+    n : int
+        Steps of the log.
+
+    Returns
+    -------
+    (n, n_states, n_outputs) ndarray
+        ``L_k = P_k H_k^T (H_k P_k H_k^T + R0)^-1``.
     """
+    check_model_length(model, n)
     F, H, G = model.F, model.H, model.G
     base = first_steps(model)
     try:
@@ -142,6 +168,12 @@ def pattern_lags(default: int, observed: np.ndarray) -> int:
     return lags
 
 
+def first_observation(pattern: ObservedPattern) -> int:
+    """The first step with an observed entry, the latest over the runs of a batch."""
+    runs = pattern.observed.reshape(-1, *pattern.observed.shape[-2:]).any(axis=-1)
+    return int(np.max(np.argmax(runs, axis=1), initial=0))
+
+
 def observed_rms(pattern: ObservedPattern) -> float:
     """RMS of the observed entries."""
     count = pattern.n_observed
@@ -212,12 +244,7 @@ class GappedPass:
         recorded: dict[str, Any],
     ) -> GappedPass:
         """Check the data (with its missing entries) and scale it near the ends of float64."""
-        n_samples = z.shape[-2]
-        if model.is_time_varying and (model.n_steps or 0) < n_samples:
-            raise DataError(
-                f"the time-varying model has {model.n_steps} steps but measurements has "
-                f"{n_samples} samples: give F_k, H_k, ... for every sample."
-            )
+        check_model_length(model, z.shape[-2])
         if model.is_time_varying and refining:
             raise ModelError(
                 "refine=True re-estimates with steady-state gains, which a time-varying model "
@@ -233,7 +260,9 @@ class GappedPass:
                 "step (only measurements may be missing)."
             )
         start = as_initial_state(model, data.x0, z.shape[:-2])
-        scale = data_scale(pattern.filled, observed_rms(pattern))
+        rms = observed_rms(pattern)
+        check_start(first_steps(model), pattern.filled, u, start, rms, pattern.observed)
+        scale = data_scale(pattern.filled, rms)
         if scale != 1.0:
             pattern = ObservedPattern(pattern.observed, pattern.filled / scale)
             u, start = u / scale, start / scale
@@ -271,7 +300,21 @@ class GappedPass:
         model, pattern, lags = self.model, self.pattern, self.lags
         n_samples = pattern.filled.shape[-2]
         closed0 = _closed_loop_at0(model, gain)
-        burn = burn_in_for(closed0, n_samples) if self.fixed_burn is None else self.fixed_burn
+        if model.is_time_varying and spectral_radius(closed0) >= 1.0:
+            raise UnstableFilterError(
+                f"the filter gain leaves the first step's F - F L H unstable (spectral radius "
+                f"{spectral_radius(closed0):.3g} >= 1): pass a stabilising filter_gain, or Q0, "
+                "R0 (their Kalman gains follow the model)."
+            )
+        if self.fixed_burn is None:
+            # Through a leading gap the filter corrects nothing: the start-up transient
+            # decays only from the first observation on (the latest one of a batch).
+            first = first_observation(pattern)
+            burn = first + burn_in_for(closed0, n_samples - first)
+            if not model.is_time_varying:
+                warn_capped_burn_in(gain_facts(model, gain), burn - first)
+        else:
+            burn = self.fixed_burn
         if n_samples - burn < 2 * lags:
             raise DataError(
                 f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so "
@@ -283,8 +326,17 @@ class GappedPass:
             e = gapped_innovations(model, pattern, gain, self.u, self.start)
         _check_stable_innovations(e, pattern)
         memory = burn_in_for(closed0, n_samples, cap=n_samples)
-        n_batches = max(n_batches_for(memory, n_samples - burn, lags), 1)
+        # A batch spans a few filter memories of the stretch that holds data, and has a few
+        # observations of every output.
+        obs = pattern.observed.reshape(-1, *pattern.observed.shape[-2:])[:, burn:]
+        steps = np.flatnonzero(obs.any(axis=(0, 2)))
+        span = int(steps[-1] - steps[0] + 1) if steps.size else 0
+        fewest = int(obs.sum(axis=1).min())
+        n_batches = max(min(n_batches_for(memory, span, lags), fewest // 4), 1)
         sums = masked_lag_sums(e, pattern.observed, lags, burn, n_batches)
+        # Every output needs observations in enough batches (per run).
+        heard = np.diagonal(sums.batch_counts[..., 0, :, :], axis1=-2, axis2=-1) > 0
+        enough = int(np.count_nonzero(heard, axis=-2).min()) >= MIN_BATCHES
         used = self.recorded | {
             "gain": source,
             "burn_in": burn,
@@ -302,7 +354,7 @@ class GappedPass:
             self.constraint,
             used,
             self.scale**2,
-            batch_errors=n_batches >= MIN_BATCHES,
+            batch_errors=n_batches >= MIN_BATCHES and enough,
         )
 
 
@@ -333,20 +385,33 @@ def estimate_from_sums(
     n_samples = obs.shape[1]
     C = sums.autocovariance.reshape(runs, lags, *sums.counts.shape[-2:])
     counts = sums.counts.reshape(runs, lags, *sums.counts.shape[-2:])
-    cov = batch_means_covariance(sums).reshape(runs, C[0].size, C[0].size) if batch_errors else None
+    rows = C[0].size
+    if batch_errors:
+        cov = batch_means_covariance(sums).reshape(runs, rows, rows)
+    else:  # never Bartlett's formula here: it assumes a stationary, gap-free sequence
+        cov = np.full((runs, rows, rows), np.nan)
     Q_cols = np.concatenate([structure.Q.basis, structure.Q.offset[None]])
     R_cols = np.concatenate([structure.R.basis, structure.R.offset[None]])
     groups = _pattern_groups(obs)
     results: list[tuple[np.ndarray, CMEstimate]] = []
     caught_all: list[warnings.WarningMessage] = []
     rtol = check_rank_rtol(used["rank_rtol"])
+    bounds = _gap_free_bounds(model, gain, structure, lags)
     leaders = np.array([members[0] for members in groups])
     with np.errstate(over="ignore", invalid="ignore"):
         expected_all = expected_lag_sums(model, gain, obs[leaders], Q_cols, R_cols, lags, burn)
     _check_stable_on_pattern(expected_all, counts, n_samples)
     for group, members in enumerate(groups):
         design = _pattern_design(
-            model, gain, expected_all[group], counts[members[0]], structure, lags, rtol, n_samples
+            model,
+            gain,
+            expected_all[group],
+            counts[members[0]],
+            structure,
+            lags,
+            rtol,
+            n_samples,
+            bounds,
         )
         data = np.where(counts[members] > 0, np.nan_to_num(C[members]), 0.0)
         if single:  # one log: an unbatched result
@@ -361,7 +426,7 @@ def estimate_from_sums(
                 n_samples=n_samples,
                 burn_in=burn,
                 scale2=scale2,
-                sample_covariance=None if cov is None else (cov[0] if single else cov[members]),
+                sample_covariance=cov[0] if single else cov[members],
             )
         caught_all.extend(caught)
         results.append((members, est))
@@ -373,9 +438,6 @@ def estimate_from_sums(
         "time-varying design of the gap pattern"
         + ("" if batch_errors else "; the log is too short for batch-means standard errors"),
     )
-    if not batch_errors:
-        nan = np.full_like(np.asarray(est.parameter_covariance), np.nan)
-        est = replace(est, parameter_covariance=nan)
     return replace(est, notes=est.notes + notes)
 
 
@@ -433,6 +495,7 @@ def _pattern_design(
     lags: int,
     rtol: float,
     n_samples: int,
+    gap_free_bounds: FloatArray | None,
 ) -> CMDesign:
     """The rank-tested design of one gap pattern from its expected lag sums (the columns
     of the basis, then the known parts of Q and R last of each block)."""
@@ -441,9 +504,13 @@ def _pattern_design(
         mean = np.where(counts > 0, expected / np.maximum(counts, 1.0), 0.0)
     matrix = np.delete(mean, [k_q, mean.shape[0] - 1], axis=0).reshape(mean.shape[0] - 2, -1).T
     offset = mean[k_q] + mean[-1]
-    # A column at round-off level next to the others is a parameter the pattern hides
-    # (e.g. R[0,1] of sensors never observed together), not a weak one.
-    bounds = np.full(matrix.shape[1], float(np.linalg.norm(matrix, axis=0).max(initial=0.0)))
+    # A column at round-off level next to what the same parameter shows without gaps is a
+    # parameter the pattern hides (e.g. R[0,1] of sensors never observed together).
+    norms = np.linalg.norm(matrix, axis=0)
+    if gap_free_bounds is None:  # no stable gap-free filter to compare with
+        bounds = np.full(matrix.shape[1], float(norms.max(initial=0.0)))
+    else:
+        bounds = np.maximum(gap_free_bounds, norms)
     report, factor = factored_rank_test(
         matrix, structure.names, rtol, bounds, symmetric_block=lag_zero_block(model.n_outputs)
     )
@@ -451,6 +518,19 @@ def _pattern_design(
         raise _pattern_unidentifiable(report, structure, n_samples)
     L0 = gain if gain.ndim == 2 else gain[0]
     return CMDesign(matrix, offset, structure, L0, lags, report, model, factor)
+
+
+def _gap_free_bounds(
+    model: LinearModel, gain: FloatArray, structure: ResolvedStructure, lags: int
+) -> FloatArray | None:
+    """Per column, the size the gap-free design of step 0 says the column could have
+    (None when that filter is not stable)."""
+    base = first_steps(model)
+    L0 = gain if gain.ndim == 2 else gain[0]
+    if spectral_radius(base.F - base.F @ L0 @ base.H) >= 1.0:
+        return None
+    _, bounds = AutocovarianceMap(base, L0, lags).stacked(structure.Q.basis, structure.R.basis)
+    return np.asarray(bounds)
 
 
 def _pattern_groups(obs: np.ndarray) -> list[np.ndarray]:
@@ -493,8 +573,14 @@ def _reissue_summary(caught: list[warnings.WarningMessage], runs: int) -> None:
         kinds[w.category] += 1
         first.setdefault(w.category, str(w.message))
     for category, count in kinds.items():
-        prefix = f"in {count} of the solves over {runs} run(s): " if count > 1 else ""
-        warn(prefix + first[category], category)
+        if count > 1:  # the figures in the message are those of the first such pattern
+            warn(
+                f"{count} of the gap patterns of the {runs} run(s) raised this; the first: "
+                + first[category],
+                category,
+            )
+        else:
+            warn(first[category], category)
 
 
 #: Per-run fields of a CMEstimate (stacked along the runs of a batch).
@@ -547,9 +633,7 @@ def cm_from_gapped_innovations(
     e = pattern.filled / scale
     n_samples = e.shape[-2]
     _observed_checks(pattern, n_lags, burn_in)
-    closed0 = _closed_loop_at0(model, filter_gain)
-    if spectral_radius(closed0) >= 1.0:
-        raise ModelError("the filter gain does not stabilise F - F L H.")
+    closed0 = _closed_loop_at0(model, filter_gain)  # stable: the caller checked the gain
     memory = burn_in_for(closed0, n_samples, cap=n_samples)
     n_batches = max(n_batches_for(memory, n_samples - burn_in, n_lags), 1)
     sums = masked_lag_sums(e, pattern.observed, n_lags, burn_in, n_batches)

@@ -16,6 +16,7 @@ from ..exceptions import (
     ConvergenceWarning,
     ModelError,
     NoiseCovError,
+    UnstableFilterError,
 )
 
 __all__ = [
@@ -45,13 +46,14 @@ def refined(
     tolerance: float,
     start: tuple[FloatArray, FloatArray] | None,
     measurement_share: FloatArray | None = None,
+    n_samples: int = 1,
 ) -> CMEstimate:
     """Re-estimate with the gain of each estimate until it stops moving (see estimate_cm).
 
     ``measurement_share`` (a log with missing samples: the share of samples each output
-    reports) scales each pass's ``R`` by ``1 / share`` before its gain is computed (see
-    :func:`share_scaled`), so that a rarely reporting sensor does not get the gain of one
-    that reports at every step.
+    reports): a pass whose gain diverges through the gaps (``UnstableFilterError``) is
+    made again with the gain of ``R`` scaled by ``1 / share`` (see :func:`share_scaled`),
+    which suits a rarely reporting, precise sensor.
 
     The gain of the next pass is the usable filter (R floored, stability
     margin, see :mod:`filterpy_noisecov._gain`) of ``Q_mean + 0.01 Q_prev`` and
@@ -71,7 +73,16 @@ def refined(
     moved = np.inf
     for passes in range(1, max_iterations + 1):
         with collected() as caught:
-            est = one_pass(gain, source)
+            try:
+                est = one_pass(gain, source)
+            except UnstableFilterError:
+                if measurement_share is None or Q_prev is None or R_prev is None:
+                    raise
+                gain = usable_filter(
+                    model, Q_prev, share_scaled(R_prev, measurement_share), n_samples=n_samples
+                ).gain.filter_gain
+                source += ", R per reporting share (the plain gain diverges through the gaps)"
+                est = one_pass(gain, source)
         history.append(np.asarray(est.theta))
         if previous is not None:
             se = np.maximum(est.standard_errors, 1e-300)
@@ -87,11 +98,7 @@ def refined(
         R_next = np.asarray(R_mean) if R_prev is None else R_mean + GAIN_MEMORY * R_prev
         try:
             usable = usable_filter(
-                model,
-                Q_next,
-                share_scaled(R_next, measurement_share),
-                n_samples=est.n_samples,
-                q_scale=_q_scale(est),
+                model, Q_next, R_next, n_samples=est.n_samples, q_scale=_q_scale(est)
             )
         except NoiseCovError:
             break  # keep the last estimate; the loop did not converge

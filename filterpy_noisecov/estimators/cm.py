@@ -45,8 +45,8 @@ from .._validation import (
     data_scale,
     root_mean_square,
 )
-from .._warnings import warn
-from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
+from ..exceptions import DataError, DimensionError, ModelError, UnstableFilterError
+from ._cm_checks import check_start, warn_capped_burn_in
 from ._cm_gaps import GappedPass, cm_from_gapped_innovations, time_varying_gains
 from ._design import (
     DEFAULT_RANK_RTOL,
@@ -57,7 +57,7 @@ from ._design import (
     identifiable_design,
     observability_index,
 )
-from ._memo import GainFacts, _resolved, cached_design, default_lags, gain_facts
+from ._memo import _resolved, cached_design, default_lags, gain_facts
 from ._refine import (
     DEFAULT_MAX_ITERATIONS,
     DEFAULT_TOLERANCE,
@@ -192,42 +192,6 @@ def _cached_radius(model: LinearModel) -> Callable[[FloatArray], float]:
     return lambda L: gain_facts(model, L).spectral_radius
 
 
-#: A first innovation this many times the data's RMS means x0 does not describe the log.
-MAX_START_ERROR = 1e10
-
-
-def _check_start(
-    model: LinearModel, z: FloatArray, u: FloatArray, start: FloatArray, rms: float
-) -> None:
-    """Refuse an x0 so far from the data that its start-up transient would swamp the log."""
-    first = z[..., 0, :] - start @ model.H.T - u[..., 0, :] @ model.D.T
-    with np.errstate(over="ignore", invalid="ignore"):
-        worst = float(np.max(np.abs(first), initial=0.0))
-    if not np.isfinite(worst) or worst > MAX_START_ERROR * max(rms, np.finfo(float).tiny):
-        raise DataError(
-            f"x0 puts the first innovation at {worst:.3g}, more than {MAX_START_ERROR:.0e} times "
-            f"the measurements' RMS ({rms:.3g}): the filter's start-up transient would swamp "
-            "the estimate; give x0 near the state of the first measurement (default: zeros)."
-        )
-
-
-#: A default burn-in that leaves more than this share of the start-up transient warns.
-BURN_IN_WARN = 0.1
-
-
-def _warn_capped_burn_in(facts: GainFacts, burn: int) -> None:
-    """ShortLogWarning when the capped default burn-in leaves much of the start-up transient."""
-    left = facts.transient_left(burn)
-    if left > BURN_IN_WARN:
-        warn(
-            f"the log is short for this filter's start-up: the default burn-in ({burn} samples, "
-            f"10 % of the log) leaves {100 * left:.0f} % of the initial error "
-            f"(||Fbar^{burn}|| = {left:.2g}); the estimate may be biased by x0: give x0 near the "
-            "first state, a faster filter gain, or a longer log (burn_in=... to override).",
-            ShortLogWarning,
-        )
-
-
 def _check_refinement_options(o: CMOptions, refining: bool) -> None:
     """max_iterations and tolerance steer the refinement: refuse them without it."""
     changed = [
@@ -257,7 +221,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     share = None
     if rms is None or model.is_time_varying:  # the time-varying design of the gaps (or model)
         share = _reporting_share(z)
-        start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2], share)
+        start_gain, gain_source, notes = _gapped_gain(model, o, z.shape[-2])
         refining = check_refine(o.refine, z.ndim == 3)
         _check_refinement_options(o, refining)
         recorded = _recorded_options(model, data, o, refining, None)
@@ -267,7 +231,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         check_informative(z, "measurements")
         one_pass = _Pass.of(model, data, z, o, rms)
     if not one_pass.refining:
-        est = one_pass(start_gain, gain_source)
+        est = _first_pass(model, one_pass, start_gain, gain_source, o, share, z.shape[-2])
         if o.filter_gain is None and z.ndim == 2:
             notes += (
                 "one pass with the gain of Q0, R0; refine=True re-estimates with the gain of "
@@ -292,6 +256,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         tolerance,
         start_covariances,
         share,
+        z.shape[-2],
     )
 
 
@@ -333,6 +298,27 @@ def _recorded_options(
     }
 
 
+def _first_pass(
+    model: LinearModel,
+    one_pass: _Pass | GappedPass,
+    gain: FloatArray,
+    source: str,
+    o: CMOptions,
+    share: FloatArray | None,
+    n_samples: int,
+) -> CMEstimate:
+    """One pass with the start gain; on a gapped log whose filter diverges through the gaps
+    with the gain of ``Q0``, ``R0``, one with the gain of ``R0`` per reporting share."""
+    try:
+        return one_pass(gain, source)
+    except UnstableFilterError:
+        if share is None or o.filter_gain is not None or o.Q0 is None or o.R0 is None:
+            raise
+    R0 = share_scaled(as_covariance(o.R0, "R0", model.n_outputs), share)
+    L, _, _ = resolve_gain(model, None, o.Q0, R0, n_samples)
+    return one_pass(L, source + ", R0 per reporting share (the plain gain diverges in the gaps)")
+
+
 def _reporting_share(z: FloatArray) -> FloatArray:
     """The share of samples in which each output reports, ``(p,)`` (over all runs)."""
     observed = ~np.isnan(z.reshape(-1, z.shape[-1]))
@@ -340,21 +326,16 @@ def _reporting_share(z: FloatArray) -> FloatArray:
 
 
 def _gapped_gain(
-    model: LinearModel, o: CMOptions, n_samples: int, share: FloatArray | None
+    model: LinearModel, o: CMOptions, n_samples: int
 ) -> tuple[FloatArray, str, tuple[str, ...]]:
     """The innovation filter's gain for a gapped log or a time-varying model.
 
-    A time-invariant model takes a given gain as it is, or the steady-state gain of
-    ``Q0`` and ``R0`` scaled by each output's reporting share
-    (:func:`~filterpy_noisecov.estimators._refine.share_scaled`; the filter masks the gain
-    through the gaps). A time-varying one takes a given constant gain, or the Kalman
-    gains of ``Q0``, ``R0`` along the model (one per step).
+    A time-invariant model takes the gap-free choice (the filter masks the gain through
+    the gaps; see :func:`_first_pass` for a gain that diverges there). A time-varying one
+    takes a given constant gain, or the Kalman gains of ``Q0``, ``R0`` along the model
+    (one per step).
     """
     if not model.is_time_varying:
-        if o.filter_gain is None and o.R0 is not None and share is not None:
-            R0 = share_scaled(as_covariance(o.R0, "R0", model.n_outputs), share)
-            L, _, notes = resolve_gain(model, None, o.Q0, R0, n_samples)
-            return L, "steady-state gain of Q0, R0 (R0 per reporting share)", notes
         return resolve_gain(model, o.filter_gain, o.Q0, o.R0, n_samples)
     if o.filter_gain is not None:
         if o.Q0 is not None or o.R0 is not None:
@@ -362,7 +343,9 @@ def _gapped_gain(
                 "pass either filter_gain or the initial guesses Q0 and R0, not both: the "
                 "guesses only serve to compute the filter's gains."
             )
-        L = as_matrix(o.filter_gain, "filter_gain", (model.n_states, model.n_outputs))
+        L = as_matrix(
+            o.filter_gain, "filter_gain", (model.n_states, model.n_outputs), allow_scalar=True
+        )
         return L, "given filter gain", ()
     if o.Q0 is None or o.R0 is None:
         raise ModelError(
@@ -397,7 +380,7 @@ class _Pass:
         (``rms``: the measurements' RMS, which both checks below need)."""
         u = as_inputs(model, data.inputs, z)
         start = as_initial_state(model, data.x0, z.shape[:-2])
-        _check_start(model, z, u, start, rms)
+        check_start(model, z, u, start, rms)
         scale = data_scale(z, rms)
         if scale != 1.0:  # exact (a power of two): the autocovariances stay inside float64
             z, u, start = z / scale, u / scale, start / scale
@@ -414,7 +397,7 @@ class _Pass:
         facts = gain_facts(model, L)
         burn = facts.burn_in(n_samples) if self.fixed_burn is None else self.fixed_burn
         if self.fixed_burn is None:
-            _warn_capped_burn_in(facts, burn)
+            warn_capped_burn_in(facts, burn)
         if n_samples - burn < 2 * lags:
             raise DataError(
                 f"too few samples for the lags: {n_samples} samples, burn-in {burn}, so "
