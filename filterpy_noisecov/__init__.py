@@ -26,6 +26,7 @@ from ._simulate import simulate
 from ._tuning import TuningReport
 from .adapters.control import StateSpaceEstimate, estimate_statespace
 from .adapters.filterpy import Tuned, apply_tuning, tune, tune_from_innovations
+from .estimators._statistics import CMStatistics
 from .estimators.cm import (
     cm_parameter_covariance,
     default_burn_in,
@@ -42,6 +43,7 @@ __version__ = "0.1.0"
 __all__ = [
     "METHODS",
     "CMEstimate",
+    "CMStatistics",
     "CovarianceStructure",
     "IdentifiabilityReport",
     "LinearModel",

@@ -13,6 +13,7 @@ from ._validation import batch_size
 from .estimators import cm as _cm  # noqa: F401 - registers "cm"
 from .estimators import mle as _mle  # noqa: F401 - registers "mle"
 from .estimators import threeom as _threeom  # noqa: F401 - registers "threeom" and "ekf"
+from .estimators._fleet import fleet_error, is_fleet
 from .estimators._registry import Data, get, make_options, methods
 from .exceptions import ModelError
 
@@ -37,9 +38,13 @@ def estimate(
     ----------
     model : LinearModel
         The linear model (F, H, and optionally G, B, D).
-    measurements : (N, p) or (n_runs, N, p) array_like
+    measurements : (N, p) or (n_runs, N, p) array_like, or list of (N_i, p)
         Time-first measurement log(s); a leading batch axis gives batched
-        results (``Q`` of shape ``(n_runs, g, g)``).
+        results (``Q`` of shape ``(n_runs, g, g)``). A *list* (or tuple) of
+        logs of any lengths is a fleet, pooled into one estimate
+        (``method="cm"`` only; the list form decides, not the lengths: stack
+        equal-length logs into an array for per-run estimates); CM's
+        ``per_log=True`` adds each log's own estimate.
     method : {"cm", "threeom", "ekf"}
         ``"cm"``: correlation method / autocovariance least squares
         (:func:`estimate_cm`), with a given filter gain, the steady-state gain
@@ -50,9 +55,11 @@ def estimate(
         Any method registered with
         :func:`filterpy_noisecov.estimators._registry.register` is accepted.
     inputs : (N, m) or (n_runs, N, m) array_like, optional
-        Known inputs (required when the model has ``B``/``D``).
+        Known inputs (required when the model has ``B``/``D``); for a fleet a
+        list with one entry per log.
     x0 : (n,) or (n_runs, n) array_like, optional
-        Prior state estimate of the first measurement (zeros).
+        Prior state estimate of the first measurement (zeros); for a fleet a
+        list with one entry (or None) per log.
     **options
         The method's options, e.g. ``Q0``, ``R0``, ``structure`` (every
         method) and ``filter_gain``, ``n_lags``, ``refine`` (CM) or ``P0``,
@@ -86,8 +93,12 @@ def estimate(
     ('threeom', (200, 1, 1))
     """
     estimator = get(method)
+    fleet = isinstance(model, LinearModel) and is_fleet(measurements, model.n_outputs)
+    if fleet and not estimator.fleets:
+        raise fleet_error(estimator.name)
     result = estimator.run(model, Data(measurements, inputs, x0), make_options(method, options))
-    _check_shapes(estimator.name, result, model, batch_size(measurements, model.n_outputs))
+    runs = None if fleet else batch_size(measurements, model.n_outputs)
+    _check_shapes(estimator.name, result, model, runs)
     return result
 
 

@@ -17,7 +17,7 @@ import scipy.linalg.lapack
 from numpy.typing import ArrayLike
 
 from ._arguments import as_initial_state, as_inputs, check_filter_gain, closed_loop_matrix
-from ._filters import InnovationFilter, innovation_filter
+from ._filters import InnovationFilter, SchurFilter, innovation_filter
 from ._linalg import FloatArray, power_stack
 from ._model import LinearModel
 from ._threads import blas_limited
@@ -25,8 +25,12 @@ from ._validation import as_time_series
 
 __all__ = [
     "CHUNK_ELEMENTS",
+    "MAX_POWER_ELEMENTS",
     "ObservedPattern",
     "chunk_length",
+    "continued_gapped_innovations",
+    "end_state",
+    "filter_horizon",
     "filtered_innovations",
     "gapped_innovations",
     "innovations",
@@ -195,6 +199,91 @@ MAX_RESPONSE = 4096
 MAX_BAND = 2048
 
 
+def continued_gapped_innovations(
+    model: LinearModel,
+    pattern: ObservedPattern,
+    filter_gain: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`gapped_innovations` of one stretch of a log of a time-invariant model with a
+    fixed gain, and the prior estimate ``x[N|N-1]`` after its last sample (the ``x0`` that
+    continues the filter over the next stretch: a log streamed in chunks).
+
+    The innovations are those of :func:`gapped_innovations`; the end state is the base
+    filter's on the completed log of the superposition (:func:`_superposed`, which equals
+    the gapped filter there), by :func:`end_state`; or the step-by-step recursion's when
+    the superposition does not apply.
+    """
+    completion = _completion(model, pattern, filter_gain, u, x0)
+    if completion is None:
+        return _stepped_with_state(model, pattern, filter_gain, u, x0)
+    aug, completed, u_aug, L_base, horizon = completion
+    e = filtered_innovations(aug, completed, L_base, u_aug, x0)
+    e[~pattern.observed] = 0.0
+    return e, end_state(aug, completed, L_base, u_aug, x0, horizon)
+
+
+def filter_horizon(model: LinearModel, filter_gain: FloatArray) -> int | None:
+    """Steps after which the gap-free filter has forgotten its start to below round-off
+    (``||Fbar^t||_F <= 1e-17``; None beyond 4096 steps)."""
+    return _response_horizon(closed_loop_matrix(model, filter_gain))
+
+
+#: Most entries of the stack of powers of ``Fbar`` that :func:`end_state` builds (8 MiB).
+MAX_POWER_ELEMENTS = 2**20
+
+
+def end_state(
+    model: LinearModel,
+    z: FloatArray,
+    filter_gain: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    horizon: int | None,
+    powers: FloatArray | None = None,
+) -> FloatArray:
+    """The prior estimate ``x[N|N-1]`` after the gap-free filter ran over one log ``z``
+    ``(N, p)`` from ``x0``.
+
+    ``x[N] = Fbar^N x0 + sum_k Fbar^(N-1-k) d[k]`` (``d[k] = K_p z[k] + (B - K_p D) u[k]``)
+    over the last ``horizon`` samples only (:func:`filter_horizon`), from zero: the state
+    before them enters with ``Fbar^horizon``, below round-off of the state itself.
+    ``powers`` (``Fbar^0, Fbar^1, ...``) when the caller has them; the Schur-form
+    recursion when the stack would be large (a slow filter, many states).
+    """
+    if horizon is not None and z.shape[-2] > horizon:
+        z, u, x0 = z[-horizon:], u[-horizon:], np.zeros_like(x0)
+    steps, n = z.shape[-2], model.n_states
+    if powers is None or powers.shape[0] <= steps:
+        if (steps + 1) * n * n > MAX_POWER_ELEMENTS:
+            return SchurFilter(model, filter_gain).run(z, u, x0)[1]
+        powers = power_stack(np.eye(n), closed_loop_matrix(model, filter_gain), steps + 1)
+    Kp = model.F @ filter_gain
+    drive = z @ Kp.T
+    if model.n_inputs:
+        drive = drive + u @ (model.B - Kp @ model.D).T
+    x = np.einsum("tij,tj->i", powers[:steps], drive[::-1]) + powers[steps] @ x0
+    return np.asarray(x)
+
+
+def _completion(
+    model: LinearModel, pattern: ObservedPattern, L: FloatArray, u: FloatArray, x0: FloatArray
+) -> tuple[LinearModel, FloatArray, FloatArray, FloatArray, int] | None:
+    """The bases :func:`_superposed` tries, in its order: the first completed log that
+    works, with its augmented model, inputs and base gain (None if none does)."""
+    observed = pattern.observed
+    runs_obs = observed.reshape(-1, *observed.shape[-2:])
+    majority = runs_obs.mean(axis=(0, 1)) >= 0.5
+    for base in (majority, np.ones_like(majority)) if not majority.all() else (majority,):
+        if not base.any():
+            continue
+        out = _completed_on(model, pattern, L, u, x0, base)
+        if out is not None:
+            return out
+    return None
+
+
 def _superposed(
     model: LinearModel, pattern: ObservedPattern, L: FloatArray, u: FloatArray, x0: FloatArray
 ) -> FloatArray | None:
@@ -211,27 +300,27 @@ def _superposed(
     because the response decays: solved once per run (LAPACK ``tbtrs``), then the
     completed log is filtered. Exact up to the cut of the response (``||Fbar^t|| < 1e-17``).
     """
-    observed = pattern.observed
-    runs_obs = observed.reshape(-1, *observed.shape[-2:])
-    majority = runs_obs.mean(axis=(0, 1)) >= 0.5
-    for base in (majority, np.ones_like(majority)) if not majority.all() else (majority,):
-        if not base.any():
-            continue
-        out = _superposed_on(model, pattern, L, u, x0, base)
-        if out is not None:
-            return out
-    return None
+    completion = _completion(model, pattern, L, u, x0)
+    if completion is None:
+        return None
+    aug, completed, u_aug, L_base, _ = completion
+    e = filtered_innovations(aug, completed, L_base, u_aug, x0)
+    e[~pattern.observed] = 0.0
+    return e
 
 
-def _superposed_on(
+def _completed_on(
     model: LinearModel,
     pattern: ObservedPattern,
     L: FloatArray,
     u: FloatArray,
     x0: FloatArray,
     base: np.ndarray,
-) -> FloatArray | None:
-    """:func:`_superposed` with the base filter of the entries ``base``."""
+) -> tuple[LinearModel, FloatArray, FloatArray, FloatArray, int] | None:
+    """The completed log of :func:`_superposed` with the base filter of the entries
+    ``base``: the augmented model, the completed log, its inputs, the base gain (the
+    base filter on them is the gapped filter) and that filter's horizon; None when too
+    costly."""
     z, observed = pattern.filled, pattern.observed
     L_base = L * base
     horizon = _response_horizon(closed_loop_matrix(model, L_base))
@@ -255,7 +344,6 @@ def _superposed_on(
         aug = model
     slot = np.full(model.n_outputs, -1)
     slot[outside] = model.n_inputs + np.arange(outside.size)
-    lead = z.shape[:-2]
     completed = z.copy()
     flat_z = completed.reshape(-1, *z.shape[-2:])
     flat_u = u.reshape(flat_z.shape[0], *u.shape[-2:])
@@ -273,10 +361,9 @@ def _superposed_on(
             return None
         inside = base[entries]
         flat_z[r, steps[inside], entries[inside]] = s[inside]
-        flat_u[r, steps[~inside], slot[entries[~inside]]] = s[~inside]
-    e = filtered_innovations(aug, completed, L_base, u, x0)
-    e[~observed] = 0.0
-    return e.reshape(*lead, *z.shape[-2:]) if lead else e
+        if not inside.all():  # (u is the caller's read-only inputs when nothing is outside)
+            flat_u[r, steps[~inside], slot[entries[~inside]]] = s[~inside]
+    return aug, completed, u, L_base, horizon
 
 
 def _response_horizon(Fbar: FloatArray) -> int | None:
@@ -330,6 +417,17 @@ def _stepped(
     x0: FloatArray,
 ) -> FloatArray:
     """The gapped recursion one step per sample (time-varying models and gains)."""
+    return _stepped_with_state(model, pattern, gains, u, x0)[0]
+
+
+def _stepped_with_state(
+    model: LinearModel,
+    pattern: ObservedPattern,
+    gains: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`_stepped` and the prior estimate after the last sample."""
     z, observed = pattern.filled, pattern.observed
     lead, (n_samples, _) = z.shape[:-2], z.shape[-2:]
     x = np.broadcast_to(x0, (*lead, model.n_states)).astype(np.float64)
@@ -346,4 +444,4 @@ def _stepped(
         x = (x + ek @ Lk.T) @ Fk.T
         if inputs:
             x += u[..., k, :] @ step_matrix(B, k).T
-    return e
+    return e, x

@@ -305,6 +305,8 @@ class NoiseCovEstimate:
             if f.name == "structure":
                 continue  # described by parameter_names and options
             value = getattr(self, f.name)
+            if isinstance(value, tuple) and value and all(hasattr(v, "to_dict") for v in value):
+                value = [v.to_dict() for v in value]  # e.g. a fleet's per-log estimates
             data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
         data["standard_errors"] = self.standard_errors
         return dict(jsonable(data))
@@ -343,6 +345,9 @@ class CMEstimate(NoiseCovEstimate):
         (in standard errors); None when not refined.
     pass_history : tuple of ndarray
         ``theta`` after each pass.
+    per_log : tuple of CMEstimate
+        Each log's own estimate, for a pooled fleet estimated with
+        ``per_log=True`` (empty otherwise).
     """
 
     Q_unconstrained: FloatArray
@@ -360,6 +365,7 @@ class CMEstimate(NoiseCovEstimate):
     passes: int = 1
     refinement_converged: bool | None = None
     pass_history: tuple[FloatArray, ...] = ()
+    per_log: tuple[CMEstimate, ...] = ()
 
     _array_fields: ClassVar[tuple[str, ...]] = (
         "Q_unconstrained",
@@ -374,9 +380,13 @@ class CMEstimate(NoiseCovEstimate):
 
     def _extra_lines(self) -> list[str]:
         ident = self.identifiability
+        logs = int(self.options.get("n_logs", 1))
         lines = [
             f"  samples per log {self.n_samples}, burn-in {self.burn_in}, used {self.n_used}, "
-            f"lags 0..{self.n_lags - 1}",
+            f"lags 0..{self.n_lags - 1}"
+            if logs <= 1
+            else f"  pooled over {logs} logs: {self.n_samples} samples, {self.burn_in} dropped "
+            f"by the burn-ins, {self.n_used} used, lags 0..{self.n_lags - 1}",
         ]
         if self.refinement_converged is not None:
             state = "converged" if self.refinement_converged else "NOT converged"

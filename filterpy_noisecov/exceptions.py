@@ -35,7 +35,8 @@ class NoiseCovError(ValueError):
 
 
 class FileFormatError(NoiseCovError):
-    """A model or data file of the command line cannot be read or has the wrong content."""
+    """A model or data file of the command line, or a saved ``CMStatistics`` file, cannot be
+    read or has the wrong content (or file version)."""
 
 
 class DimensionError(NoiseCovError):

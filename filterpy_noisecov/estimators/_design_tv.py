@@ -19,9 +19,15 @@ products are ``A theta + offset`` with columns from one recursion per basis matr
 drops the start's transient), and jumps over gap-free stretches once it is at their
 steady state. Cost ``O(N k n^3)``
 for ``k`` parameters, memory ``O(k n^2 n_lags)`` per run; no ``n^4`` arrays.
+
+The recursion is resumable (:func:`continued_lag_sums`): its whole state after a stretch
+of a log is ``(P, Y)`` and the number of steps done, so a log streamed in chunks adds up
+the sums of its stretches (to round-off) without holding its gap pattern.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -30,7 +36,7 @@ from .._innovations import BoolArray, step_matrix
 from .._linalg import FloatArray
 from .._model import LinearModel
 
-__all__ = ["STEADY_RTOL", "expected_lag_sums"]
+__all__ = ["STEADY_RTOL", "RecursionState", "continued_lag_sums", "expected_lag_sums"]
 
 #: A state within this relative distance of the gap-free steady state counts as on it.
 STEADY_RTOL = 1e-14
@@ -76,24 +82,91 @@ def expected_lag_sums(
     """
     single = observed.ndim == 2
     obs = observed[None] if single else observed
-    p = obs.shape[-1]
-    n, g = model.n_states, model.n_noise
-    c1, c2 = Q_basis.shape[0], R_basis.shape[0]
-    cols = c1 + c2
-    # Per column: the process source G Q_c G^T (zero for R columns) and R_c (zero for Q ones).
-    R_cols = np.concatenate([np.zeros((c1, p, p)), R_basis])
-    Q_cols = np.concatenate([Q_basis, np.zeros((c2, g, g))])
-    varying = model.is_time_varying or gains.ndim == 3
+    Q_cols, R_cols = _columns(model, Q_basis, R_basis, obs.shape[-1])
     # The recursion starts from a zero prediction-error covariance: the start of a real
     # log is unknown, the burn-in drops its transient, and a start that carried (Q, R)
     # (say the gap-free steady state) would hand the design information the gap pattern
     # hides, such as R[0,1] of sensors never observed together.
-    P_start = np.zeros((cols, n, n))
-    if not varying and n <= KRONECKER_MAX_STATES:
-        out = _blocked_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, P_start)
-    else:
-        out = _stepped_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, P_start)
+    start = RecursionState.zero(model, obs.shape[0], Q_cols.shape[0], n_lags)
+    out, _ = _advance(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, start)
     return out[0] if single else out
+
+
+@dataclass(frozen=True, eq=False)
+class RecursionState:
+    """Where the recursion of :func:`expected_lag_sums` stands after ``steps`` samples of
+    a log: the prediction-error covariance ``P`` of every column, ``(runs, cols, n, n)``,
+    and the pending lags ``Y^(1..n_lags-1)``, ``(runs, cols, n_lags - 1, n, p)``."""
+
+    steps: int
+    P: FloatArray
+    Y: FloatArray
+
+    @classmethod
+    def zero(cls, model: LinearModel, runs: int, cols: int, n_lags: int) -> RecursionState:
+        """The start of a log: zero covariance (see :func:`expected_lag_sums`)."""
+        n, p = model.n_states, model.n_outputs
+        return cls(
+            0, np.zeros((runs, cols, n, n)), np.zeros((runs, cols, max(n_lags - 1, 0), n, p))
+        )
+
+
+def continued_lag_sums(
+    model: LinearModel,
+    gains: FloatArray,
+    observed: BoolArray,
+    Q_basis: FloatArray,
+    R_basis: FloatArray,
+    n_lags: int,
+    burn_in: int,
+    state: RecursionState | None = None,
+) -> tuple[FloatArray, RecursionState]:
+    """:func:`expected_lag_sums` of the next stretch of a log, continued from ``state``.
+
+    ``observed`` (``(N, p)`` or ``(n_runs, N, p)``) is the stretch of the pattern that
+    follows the ``state.steps`` samples already done (``None``: the log's start), and
+    ``burn_in`` counts from the log's start. Returns the expected sums over the pairs
+    whose later sample lies in the stretch, and the state after it: the sums of
+    consecutive stretches add up to those of the whole log (equal to round-off; the
+    one-pass result may group the steps differently).
+    """
+    single = observed.ndim == 2
+    obs = observed[None] if single else observed
+    Q_cols, R_cols = _columns(model, Q_basis, R_basis, obs.shape[-1])
+    if state is None:
+        state = RecursionState.zero(model, obs.shape[0], Q_cols.shape[0], n_lags)
+    out, after = _advance(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, state)
+    return (out[0] if single else out), after
+
+
+def _columns(
+    model: LinearModel, Q_basis: FloatArray, R_basis: FloatArray, p: int
+) -> tuple[FloatArray, FloatArray]:
+    """Per column: the process source ``Q_c`` (zero for R columns) and ``R_c`` (zero for
+    Q ones)."""
+    g = model.n_noise
+    c1, c2 = Q_basis.shape[0], R_basis.shape[0]
+    R_cols = np.concatenate([np.zeros((c1, p, p)), R_basis])
+    Q_cols = np.concatenate([Q_basis, np.zeros((c2, g, g))])
+    return Q_cols, R_cols
+
+
+def _advance(
+    model: LinearModel,
+    gains: FloatArray,
+    obs: BoolArray,
+    Q_cols: FloatArray,
+    R_cols: FloatArray,
+    n_lags: int,
+    burn_in: int,
+    state: RecursionState,
+) -> tuple[FloatArray, RecursionState]:
+    """The recursion over ``obs`` from ``state``: blocked for small time-invariant models,
+    stepped otherwise."""
+    varying = model.is_time_varying or gains.ndim == 3
+    if not varying and model.n_states <= KRONECKER_MAX_STATES:
+        return _blocked_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, state)
+    return _stepped_lag_sums(model, gains, obs, Q_cols, R_cols, n_lags, burn_in, state)
 
 
 class _Steady:
@@ -119,24 +192,26 @@ def _stepped_lag_sums(
     R_cols: FloatArray,
     n_lags: int,
     burn_in: int,
-    P_start: FloatArray,
-) -> FloatArray:
+    state: RecursionState,
+) -> tuple[FloatArray, RecursionState]:
     """:func:`expected_lag_sums` one step at a time, vectorised over runs and columns (any
-    model: time-varying, or too many states for the blocked form)."""
+    model: time-varying, or too many states for the blocked form), from ``state``."""
     runs, n_samples, p = obs.shape
-    n, cols = model.n_states, Q_cols.shape[0]
+    cols = Q_cols.shape[0]
     varying = model.is_time_varying or gains.ndim == 3
     steady = None if varying else _Steady(model, gains, Q_cols, R_cols, n_lags)
-    P = np.broadcast_to(P_start, (runs, cols, n, n)).copy()
-    Y = np.zeros((runs, cols, max(n_lags - 1, 0), n, p))
+    done = state.steps  # steps of the log before obs[:, 0]
+    P = np.broadcast_to(state.P, (runs, *state.P.shape[1:])).copy()
+    Y = np.broadcast_to(state.Y, (runs, *state.Y.shape[1:])).copy()
     sums = np.zeros((runs, cols, n_lags, p, p))
     weights = obs.astype(np.float64)
     stretch = _run_lengths(np.asarray(obs.all(axis=(0, 2))))  # gap-free steps from k on
     k, checked = 0, -CHECK_EVERY
     while k < n_samples:
+        at = done + k  # the step of the log
         if (
             steady is not None
-            and k >= burn_in + n_lags
+            and at >= burn_in + n_lags
             and stretch[k] >= MIN_JUMP
             and k - checked >= CHECK_EVERY
         ):
@@ -148,9 +223,9 @@ def _stepped_lag_sums(
                 sums[:, :, 1:] += float(stretch[k]) * steady.lags
                 k += int(stretch[k])
                 continue
-        Fk, Hk, Gk, Lk = (step_matrix(m, k) for m in (model.F, model.H, model.G, gains))
+        Fk, Hk, Gk, Lk = (step_matrix(m, at) for m in (model.F, model.H, model.G, gains))
         m = weights[:, k, :]  # (runs, p)
-        if k >= burn_in:
+        if at >= burn_in:
             lag0 = Hk @ P @ Hk.T + R_cols
             sums[:, :, 0] += lag0 * (m[:, None, :, None] * m[:, None, None, :])
             # Y^(j) holds pairs whose earlier sample is at k - j >= burn_in (zero otherwise).
@@ -162,12 +237,12 @@ def _stepped_lag_sums(
             Y[:, :, 1:] = A[:, None, None] @ Y[:, :, :-1]
         if n_lags > 1:
             new = AP @ Hk.T - KM[:, None] @ R_cols
-            Y[:, :, 0] = new * m[:, None, None, :] if k >= burn_in else 0.0
+            Y[:, :, 0] = new * m[:, None, None, :] if at >= burn_in else 0.0
         KMR = KM[:, None] @ R_cols  # (runs, cols, n, p)
         P = AP @ np.swapaxes(A, -1, -2)[:, None] + Gk @ Q_cols @ Gk.T
         P += KMR @ np.swapaxes(KM, -1, -2)[:, None]
         k += 1
-    return sums
+    return sums, RecursionState(done + n_samples, P, Y)
 
 
 #: The Kronecker-form fast path (maps of size (n^2 + ...)^2) is used up to this many states.
@@ -192,9 +267,10 @@ def _blocked_lag_sums(
     R_cols: FloatArray,
     n_lags: int,
     burn_in: int,
-    P_start: FloatArray,
-) -> FloatArray:
-    """:func:`expected_lag_sums` of a time-invariant model as affine maps on a flat state.
+    state: RecursionState,
+) -> tuple[FloatArray, RecursionState]:
+    """:func:`expected_lag_sums` of a time-invariant model as affine maps on a flat state,
+    from ``state``.
 
     The state of every column, ``[vec P, vec Y^(1..n_lags-1), e_col]``, moves by one of
     a few affine maps (one per observed pattern), so the recursion is a product of
@@ -220,13 +296,15 @@ def _blocked_lag_sums(
     width = maps.shape[-1]
     d = width - cols
     X = np.zeros((runs, width, cols))
-    X[:, : n * n] = P_start.reshape(cols, n * n).T
+    X[:, : n * n] = np.swapaxes(state.P.reshape(-1, cols, n * n), 1, 2)
+    X[:, n * n : d] = np.swapaxes(state.Y.reshape(-1, cols, d - n * n), 1, 2)
     X[:, d:] = np.eye(cols)
-    for k in range(min(burn_in, n_samples)):  # pairs before the burn-in are not formed
+    burning = min(max(burn_in - state.steps, 0), n_samples)
+    for k in range(burning):  # pairs before the burn-in are not formed
         X = burn_maps[codes[:, k]] @ X
     acc = np.zeros((runs, n_codes, d, cols))
     steps_of = np.zeros((runs, n_codes))
-    rest = codes[:, burn_in:]
+    rest = codes[:, burning:]
     if rest.shape[1]:
         L = _block_length(rest, n_codes, width)
         whole = rest.shape[1] // L * L
@@ -235,7 +313,12 @@ def _blocked_lag_sums(
                 length = L if part.shape[1] % L == 0 else part.shape[1]
                 X = _run_blocks(maps, part, length, n_codes, d, X, acc)
         np.add.at(steps_of, (np.repeat(np.arange(runs), rest.shape[1]), rest.ravel()), 1.0)
-    return _lag_sums_from(model, masks, acc, steps_of, R_cols, n_lags)
+    after = RecursionState(
+        state.steps + n_samples,
+        np.swapaxes(X[:, : n * n], 1, 2).reshape(runs, cols, n, n),
+        np.swapaxes(X[:, n * n : d], 1, 2).reshape(runs, *state.Y.shape[1:]),
+    )
+    return _lag_sums_from(model, masks, acc, steps_of, R_cols, n_lags), after
 
 
 def _pattern_maps(

@@ -49,12 +49,15 @@ class Data:
 
     Attributes
     ----------
-    measurements : (N, p) or (n_runs, N, p) array_like
-        Time-first measurements.
+    measurements : (N, p) or (n_runs, N, p) array_like, or list of (N_i, p)
+        Time-first measurements; a list of logs is a pooled fleet (methods
+        registered with ``fleets=True``).
     inputs : (N, m) or (n_runs, N, m) array_like, optional
-        Known inputs (required when the model has ``B``/``D``).
+        Known inputs (required when the model has ``B``/``D``); a list per log
+        for a fleet.
     x0 : (n,) or (n_runs, n) array_like, optional
-        Prior state estimate ``x[0|-1]`` of the first measurement (zeros).
+        Prior state estimate ``x[0|-1]`` of the first measurement (zeros); a list
+        per log for a fleet.
     """
 
     measurements: ArrayLike
@@ -124,12 +127,17 @@ class Estimator:
         ``run(model, data, options) -> NoiseCovEstimate``.
     description : str
         One line for help texts.
+    fleets : bool, default False
+        Whether ``run`` takes a list of logs of any lengths (a pooled fleet) as
+        ``data.measurements``; :func:`filterpy_noisecov.estimate` refuses one for the
+        other methods.
     """
 
     name: str
     options: type[Options]
     run: Callable[[LinearModel, Data, Any], NoiseCovEstimate]
     description: str
+    fleets: bool = False
 
     def option_names(self) -> tuple[str, ...]:
         """The options this method takes."""

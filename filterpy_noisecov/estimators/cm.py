@@ -57,6 +57,7 @@ from ._design import (
     identifiable_design,
     observability_index,
 )
+from ._fleet import Fleet, FleetPass, is_fleet
 from ._memo import GainFacts, _resolved, cached_design, default_lags, gain_facts
 from ._refine import (
     DEFAULT_MAX_ITERATIONS,
@@ -134,6 +135,9 @@ class CMOptions(Options):
     tolerance : float, default 0.25
         Refinement stops when every parameter moved less than this many
         standard errors between two passes.
+    per_log : bool, default False
+        With a list of logs (a pooled fleet): also estimate each log on its own
+        (same gain, lags and burn-in), in ``result.per_log``.
     """
 
     filter_gain: ArrayLike | None = None
@@ -148,6 +152,8 @@ class CMOptions(Options):
     tolerance: float = cli_option(
         DEFAULT_TOLERANCE, positive_flag, "refinement stops below this many standard errors"
     )
+
+    per_log: bool = False
 
     TUNING: ClassVar[dict[str, Any]] = {"refine": True}
 
@@ -252,6 +258,14 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     for need in (model.require_discrete, model.require_noise_inputs):
         need("the correlation method")
     o = options
+    if is_fleet(data.measurements, model.n_outputs):
+        return _run_fleet(model, data, o)
+    if o.per_log is not False:
+        raise ModelError(
+            f"per_log={o.per_log!r} applies to a list of logs (a pooled fleet), whose logs it "
+            "also estimates one by one; an (n_runs, N, p) array already gives one estimate per "
+            "run (pass list(measurements) to pool them), and a single log has no other."
+        )
     z, rms = _measurements(model, data)
     one_pass: _Pass | GappedPass
     share = None
@@ -290,6 +304,42 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         notes,
         max_iterations,
         tolerance,
+        start_covariances,
+        share,
+    )
+
+
+def _run_fleet(model: LinearModel, data: Data, o: CMOptions) -> CMEstimate:
+    """CM pooled over a list of logs (see :mod:`filterpy_noisecov.estimators._fleet`)."""
+    fleet = Fleet.of(model, data, _check_start)
+    share = fleet.reporting_share() if fleet.any_missing else None
+    gain, source, notes = _gapped_gain(model, o, fleet.shortest, share)
+    refining = check_refine(o.refine, False)  # one pooled estimate: refinable
+    _check_refinement_options(o, refining)
+    recorded = _recorded_options(model, data, o, refining, None)
+    one_pass = FleetPass.of(model, fleet, o, refining, recorded)
+    if not refining:
+        est = one_pass(gain, source)
+        if o.filter_gain is None:
+            notes += (
+                "one pass with the gain of Q0, R0; refine=True re-estimates with the gain of "
+                "the pooled estimate (lower variance when the guesses are far off)",
+            )
+        return replace(est, notes=est.notes + notes) if notes else est
+    start_covariances = None
+    if o.Q0 is not None and o.R0 is not None:  # resolve_gain has checked them
+        start_covariances = (
+            as_covariance(o.Q0, "Q0", model.n_noise),
+            as_covariance(o.R0, "R0", model.n_outputs),
+        )
+    return refined(
+        model,
+        one_pass,
+        gain,
+        source,
+        notes,
+        recorded["max_iterations"],
+        recorded["tolerance"],
         start_covariances,
         share,
     )
@@ -465,13 +515,21 @@ def estimate_cm(
     ----------
     model : LinearModel
         Discrete-time, time-invariant model.
-    measurements : (N, p) or (n_runs, N, p) array_like
+    measurements : (N, p) or (n_runs, N, p) array_like, or list of (N_i, p)
         Measurement log(s), time-first. A leading batch axis estimates every
-        log separately in one vectorised call.
+        log separately in one vectorised call. A *list* (or tuple) of logs, of
+        any lengths, is a fleet: one estimate pooled from all of them (the
+        logs' lag sums add; see :class:`CMStatistics`), whatever their lengths,
+        so a list of equal-length logs is pooled too (``np.stack(logs)`` for
+        per-run estimates); ``per_log=True`` adds each log's own estimate.
+        The default burn-in of a fleet is each log's default, the lags the
+        largest default of its logs.
     inputs : (N, m) or (n_runs, N, m) array_like, optional
-        Known inputs (required when the model has ``B``/``D``).
+        Known inputs (required when the model has ``B``/``D``); for a fleet a
+        list with one ``(N_i, m)`` entry per log.
     x0 : (n,) or (n_runs, n) array_like, optional
-        Prior state estimate ``x[0|-1]`` that starts the filter (zeros).
+        Prior state estimate ``x[0|-1]`` that starts the filter (zeros); for a
+        fleet a list with one ``(n,)`` entry (or None) per log.
     {options}
 
     Returns
@@ -631,5 +689,6 @@ CM = register(
         CMOptions,
         run_cm,
         "correlation method: autocovariance least squares on fixed-gain innovations",
+        fleets=True,
     )
 )
