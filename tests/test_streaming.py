@@ -30,6 +30,7 @@ from filterpy_noisecov import (
     estimate_cm_from_autocovariance,
     innovations,
     simulate,
+    steady_state_gain,
 )
 from filterpy_noisecov._autocovariance import AutocovarianceMap, masked_lag_sums
 from filterpy_noisecov._gain import burn_in_for
@@ -503,3 +504,20 @@ def test_pooled_gapped_fleets_are_unbiased_with_honest_standard_errors():
     with warnings.catch_warnings():
         theta, se = _fleet_monte_carlo(80, 50, 0.2, 34)
     _check_fleets(theta, se)
+
+
+def test_a_gapped_log_with_inputs_and_a_rare_sensor_is_estimated():
+    """The gapped filter's fallback base (every output) left the caller's read-only inputs
+    as they were, yet wrote to them: it failed with 'assignment destination is
+    read-only' for a model with inputs and a sensor reporting less than half the time."""
+    F = 0.98 * np.array([[1, 1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 1.0]])
+    G = np.array([[0.5, 0], [1, 0], [0, 0.5], [0, 1]])
+    model = LinearModel(F, [[1.0, 0, 0, 0], [0, 0, 1, 0]], G=G, B=0.1 * np.ones((4, 1)))
+    gain = steady_state_gain(model, 0.1 * np.eye(2), np.eye(2)).filter_gain
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((3000, 1))
+    z = simulate(model, np.diag([0.1, 0.2]), [[1, 0.3], [0.3, 2]], 3000, inputs=u, rng=3)
+    z[::5, 1] = np.nan
+    z[rng.random(3000) < 0.2, 1] = np.nan
+    est = estimate_cm(model, z, filter_gain=gain, inputs=u)
+    assert np.all(np.isfinite(est.Q)) and np.all(np.isfinite(est.R))
