@@ -440,7 +440,9 @@ def _balanced_edges(
     if per_batch.min() >= 0.5 * per_batch.mean():
         return None
     targets = total[-1] * np.arange(n_batches) / n_batches
-    return np.asarray(np.searchsorted(total, targets, side="right"))
+    edges = np.searchsorted(total, targets, side="right")
+    edges[0] = 0  # the first batch also holds the pairs before that output's first sample
+    return np.asarray(edges)
 
 
 def _summed_between(later: FloatArray, earlier: FloatArray, edges: np.ndarray) -> FloatArray:

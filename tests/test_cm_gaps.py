@@ -475,3 +475,18 @@ def test_sample_autocovariance_of_no_observed_innovation():
 
     with pytest.raises(DataError, match="innovations has no observed value"):
         sample_autocovariance(np.full((20, 1), np.nan), 2)
+
+
+def test_batched_lag_sums_add_up_to_the_whole_log_whatever_the_batches():
+    from filterpy_noisecov._autocovariance import masked_lag_sums
+
+    rng = np.random.default_rng(21)
+    e = rng.standard_normal((2, 3000, 2))
+    observed = np.ones(e.shape, bool)
+    observed[:, :2500, 1] = False  # the second output bunched at the end: balanced batches
+    observed[:, :3, 0] = False
+    e = np.where(observed, e, 0.0)
+    one = masked_lag_sums(e, observed, 3, 5, 1)
+    many = masked_lag_sums(e, observed, 3, 5, 20)
+    np.testing.assert_allclose(many.sums, one.sums, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(many.counts, one.counts)

@@ -73,16 +73,8 @@ def refined(
     moved = np.inf
     for passes in range(1, max_iterations + 1):
         with collected() as caught:
-            try:
-                est = one_pass(gain, source)
-            except UnstableFilterError:
-                if measurement_share is None or Q_prev is None or R_prev is None:
-                    raise
-                gain = usable_filter(
-                    model, Q_prev, share_scaled(R_prev, measurement_share), n_samples=n_samples
-                ).gain.filter_gain
-                source += ", R per reporting share (the plain gain diverges through the gaps)"
-                est = one_pass(gain, source)
+            behind = None if Q_prev is None or R_prev is None else (Q_prev, R_prev)
+            est = _pass(model, one_pass, gain, source, behind, measurement_share, n_samples)
         history.append(np.asarray(est.theta))
         if previous is not None:
             se = np.maximum(est.standard_errors, 1e-300)
@@ -121,6 +113,27 @@ def refined(
         refinement_converged=converged,
         pass_history=tuple(history),
     )
+
+
+def _pass(
+    model: LinearModel,
+    one_pass: Callable[[FloatArray, str], CMEstimate],
+    gain: FloatArray,
+    source: str,
+    behind: tuple[FloatArray, FloatArray] | None,
+    share: FloatArray | None,
+    n_samples: int,
+) -> CMEstimate:
+    """One pass; where its gain diverges through the gaps of the log, one with the gain of
+    the covariances ``behind`` it, ``R`` per reporting ``share``."""
+    try:
+        return one_pass(gain, source)
+    except UnstableFilterError:
+        if share is None or behind is None:
+            raise
+    Q, R = behind
+    gain = usable_filter(model, Q, share_scaled(R, share), n_samples=n_samples).gain.filter_gain
+    return one_pass(gain, source + ", R per reporting share (the plain gain diverges in the gaps)")
 
 
 def share_scaled(R: FloatArray, share: FloatArray | None) -> FloatArray:
