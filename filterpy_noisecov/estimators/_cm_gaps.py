@@ -3,7 +3,7 @@
 The fixed-gain filter runs through the gaps (``_innovations.gapped_innovations``), the
 lag products are averaged over the pairs that exist, and the least-squares design
 is the matching time-varying one (:mod:`filterpy_noisecov.estimators._design_tv`), so the
-estimate is unbiased whatever the gap pattern. Standard errors come from batch means
+estimate is unbiased for any gap pattern after the burn-in. Standard errors come from batch means
 of the lag products (Bartlett's formula assumes a stationary, gap-free sequence).
 Gap-free logs of time-invariant models never come here (they keep the vectorised path
 and its results bit for bit).
@@ -55,13 +55,8 @@ def first_steps(model: LinearModel) -> LinearModel:
     """The time-invariant model of step 0 (defaults of lags and burn-in for a varying one)."""
     if not model.is_time_varying:
         return model
-
-    def at0(m: FloatArray) -> FloatArray:
-        return m[0] if m.ndim == 3 else m
-
-    return LinearModel(
-        at0(model.F), at0(model.H), G=at0(model.G), B=at0(model.B), D=at0(model.D), dt=model.dt
-    )
+    F, H, G, B, D = model.at(0)
+    return LinearModel(F, H, G=G, B=B, D=D, dt=model.dt)
 
 
 def check_model_length(model: LinearModel, n_samples: int) -> None:
@@ -96,7 +91,6 @@ def time_varying_gains(model: LinearModel, Q0: FloatArray, R0: FloatArray, n: in
         ``L_k = P_k H_k^T (H_k P_k H_k^T + R0)^-1``.
     """
     check_model_length(model, n)
-    F, H, G = model.F, model.H, model.G
     base = first_steps(model)
     try:
         P = scipy.linalg.solve_discrete_are(base.F.T, base.H.T, base.G @ Q0 @ base.G.T, R0)
@@ -104,9 +98,7 @@ def time_varying_gains(model: LinearModel, Q0: FloatArray, R0: FloatArray, n: in
         P = base.G @ Q0 @ base.G.T + np.eye(model.n_states)
     gains = np.empty((n, model.n_states, model.n_outputs))
     for k in range(n):
-        Fk = F[k] if F.ndim == 3 else F
-        Hk = H[k] if H.ndim == 3 else H
-        Gk = G[k] if G.ndim == 3 else G
+        Fk, Hk, Gk, _, _ = model.at(k)
         S = Hk @ P @ Hk.T + R0
         Lk = np.linalg.solve(S, Hk @ P).T  # P H^T S^-1 (S symmetric)
         gains[k] = Lk
