@@ -15,4 +15,7 @@ napoleon_use_ivar = True  # "Attributes" as field lists: no duplicate object des
 autodoc_member_order = "bysource"
 autodoc_typehints = "none"  # the numpydoc sections already describe every type
 myst_heading_anchors = 3
-suppress_warnings = ["myst.header"]
+# "ref.python": an "Attributes" field (napoleon's :ivar:) names an attribute, which Sphinx
+# also tries as a link; a name that two classes share (filter_gain: CMStatistics and
+# SteadyStateGain) is then ambiguous, though the field documents its own class.
+suppress_warnings = ["myst.header", "ref.python"]
