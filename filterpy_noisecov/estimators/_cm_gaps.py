@@ -26,7 +26,7 @@ from .._identifiability import factored_rank_test
 from .._innovations import ObservedPattern, gapped_innovations
 from .._linalg import FloatArray, project_psd, spectral_radius
 from .._model import LinearModel, ResolvedStructure
-from .._result import CMEstimate
+from .._result import CMEstimate, NoiseCovEstimate
 from .._validation import check_count, data_scale
 from .._warnings import warn
 from ..exceptions import DataError, IdentifiabilityError, ModelError, UnstableFilterError
@@ -575,21 +575,12 @@ def _reissue_summary(caught: list[warnings.WarningMessage], runs: int) -> None:
             warn(first[category], category)
 
 
-#: Per-run fields of a CMEstimate (stacked along the runs of a batch).
-_RUN_FIELDS = (
-    "Q",
-    "R",
-    "theta",
-    "entries",
-    "parameter_covariance",
-    "on_boundary",
-    "Q_unconstrained",
-    "R_unconstrained",
-    "min_eigenvalues",
-    "constraint_active",
-    "converged",
-    "sample_autocovariance",
-    "fitted_autocovariance",
+#: Per-run fields of a CMEstimate (stacked along the runs of a batch): its array fields
+#: but the filter gain, which every run shares.
+_RUN_FIELDS = tuple(
+    name
+    for name in NoiseCovEstimate._array_fields + CMEstimate._array_fields
+    if name != "filter_gain"
 )
 
 
