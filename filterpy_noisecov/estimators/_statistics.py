@@ -559,6 +559,11 @@ class CMStatistics:
         """
         config = self._config
         p = config.model.n_outputs
+        if type(measurements).__module__.split(".")[0] == "dask":  # a task graph (_dask_cm)
+            from ._dask_cm import stream_dask
+
+            stream_dask(self, measurements, inputs)
+            return
         if _empty_chunk(measurements, p):
             return
         z = as_time_series(

@@ -48,6 +48,7 @@ from .._validation import (
 from ..exceptions import DataError, DimensionError, ModelError, UnstableFilterError
 from ._cm_checks import check_start, warn_capped_burn_in
 from ._cm_gaps import GappedPass, cm_from_gapped_innovations, time_varying_gains
+from ._dask_cm import DaskFleet, DaskPass, batched_dask, is_dask_array, is_dask_data
 from ._design import (
     DEFAULT_RANK_RTOL,
     check_rank_rtol,
@@ -222,6 +223,10 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
     for need in (model.require_discrete, model.require_noise_inputs):
         need("the correlation method")
     o = options
+    if is_dask_data(data.measurements):  # a task graph per pass (see _dask_cm)
+        if is_dask_array(data.measurements) and np.ndim(data.measurements) == 3:
+            return batched_dask(run_cm, model, data, o)
+        return _run_fleet(model, data, o)
     if is_fleet(data.measurements, model.n_outputs):
         return _run_fleet(model, data, o)
     if o.per_log is not False:
@@ -276,13 +281,18 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
 
 def _run_fleet(model: LinearModel, data: Data, o: CMOptions) -> CMEstimate:
     """CM pooled over a list of logs (see :mod:`filterpy_noisecov.estimators._fleet`)."""
-    fleet = Fleet.of(model, data, check_start)
+    fleet: Fleet | DaskFleet
+    one_pass: FleetPass | DaskPass
+    fleet = (DaskFleet if is_dask_data(data.measurements) else Fleet).of(model, data, check_start)
     share = fleet.reporting_share() if fleet.any_missing else None
     gain, source, notes = _gapped_gain(model, o, fleet.shortest)
     refining = check_refine(o.refine, False)  # one pooled estimate: refinable
     _check_refinement_options(o, refining)
     recorded = _recorded_options(model, data, o, refining, None)
-    one_pass = FleetPass.of(model, fleet, o, refining, recorded)
+    if isinstance(fleet, DaskFleet):
+        one_pass = DaskPass.of(model, fleet, o, refining, recorded)
+    else:
+        one_pass = FleetPass.of(model, fleet, o, refining, recorded)
     if not refining:
         est = _first_pass(model, one_pass, gain, source, o, share, fleet.shortest)
         if o.filter_gain is None:
