@@ -6,6 +6,7 @@ data to 1e-10 relative: the split is exact, so anything looser would hide a bug.
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 
@@ -85,7 +86,7 @@ def test_boundary_states_are_the_sequential_filter_states():
     lengths = [3, 40, 1, 200, 256]
     bounds = np.cumsum([0, *lengths])
     u = np.zeros((500, 0))
-    ends = [zero_start_end(config, z[a:b], u[a:b]) for a, b in zip(bounds, bounds[1:])]
+    ends = [zero_start_end(config, z[a:b], u[a:b]) for a, b in itertools.pairwise(bounds)]
     x0 = np.array([1.0, -2.0])
     states = boundary_states(config, x0, ends, lengths)
     Fbar = MODEL.F - MODEL.F @ L @ MODEL.H
@@ -94,7 +95,7 @@ def test_boundary_states_are_the_sequential_filter_states():
         if k in bounds:
             want.append(x.copy())
         x = Fbar @ x + MODEL.F @ L @ z[k]
-    for got, expected in zip(states, want):
+    for got, expected in zip(states, want, strict=True):
         _close(got, expected)
 
 
@@ -130,7 +131,7 @@ def test_fleet_of_dask_logs_equals_the_in_memory_fleet_with_per_log():
     want = estimate(MODEL, logs, **GUESS, per_log=True)
     got = estimate(MODEL, [da.from_array(z, chunks=(1000, 2)) for z in logs], **GUESS, per_log=True)
     _same_estimate(got, want)
-    for g, w in zip(got.per_log, want.per_log):
+    for g, w in zip(got.per_log, want.per_log, strict=True):
         _same_estimate(g, w)
 
 
