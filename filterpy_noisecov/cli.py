@@ -100,6 +100,19 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument(
         "--r-structure", default="full", choices=("full", "diagonal"), help="R structure"
     )
+    est.add_argument(
+        "--stream",
+        action="store_true",
+        help="read an .npy file in chunks (memory-mapped) instead of whole: for logs larger "
+        "than memory (CM, one pass with the model file's filter_gain or the gain of Q0, R0); "
+        "a .zarr store always streams, and so does an .npy file over 2 GiB",
+    )
+    est.add_argument(
+        "--chunk-rows",
+        type=_positive_int,
+        default=None,
+        help="rows per chunk when streaming (262144)",
+    )
     _add_option_flags(est)
     est.add_argument(
         "--json", metavar="FILE", help="write the result as JSON to FILE ('-' = stdout)"
@@ -171,6 +184,8 @@ def _estimate_command(args: argparse.Namespace) -> int:
 
     flags = {f.name for m in methods() for f in dataclasses.fields(get(m).options)}
     options = {k: v for k, v in vars(args).items() if k in flags}
+    if _streams(args):
+        return _stream_command(args, options)
     z = None
     try:
         model, extras = read_model(args.model)
@@ -218,6 +233,78 @@ def _estimate_command(args: argparse.Namespace) -> int:
         text = observed[0] + "\n" + text
         payload = {**payload, "data": observed[1]}
     return _emit(text, payload, args.json)
+
+
+def _streams(args: argparse.Namespace) -> bool:
+    """Whether the data file is streamed: a Zarr store, ``--stream``, or an NPY over the
+    in-memory limit."""
+    from pathlib import Path
+
+    from ._files import MAX_DATA_BYTES
+
+    p = Path(args.data)
+    if p.suffix.lower() == ".zarr":
+        return True
+    if p.suffix.lower() != ".npy":
+        if args.stream:
+            return True  # refused with the formats that stream
+        return False
+    return bool(args.stream) or (p.is_file() and p.stat().st_size > MAX_DATA_BYTES)
+
+
+def _stream_command(args: argparse.Namespace, options: dict[str, Any]) -> int:
+    """``noisecov estimate`` on a log streamed from disk (CM, one pass)."""
+    import numpy as np
+
+    from ._files import read_model
+    from ._gain import steady_state_gain
+    from ._model import NoiseStructure
+    from ._stream_files import DEFAULT_CHUNK_ROWS, open_streamed_log, streamed_cm
+    from .exceptions import ModelError, NoiseCovError
+
+    try:
+        if not args.data.lower().endswith((".npy", ".zarr")):
+            raise ModelError(
+                f"--stream reads .npy files (memory-mapped) and .zarr stores; {args.data} is "
+                "neither: convert it (numpy.save) or drop --stream."
+            )
+        if args.method != "cm":
+            raise ModelError(
+                f"a streamed log is estimated by the correlation method (its statistics add up "
+                f"over chunks); --method {args.method} needs the whole log in memory."
+            )
+        unsupported = sorted(set(options) - {"n_lags", "burn_in"})
+        if unsupported:
+            flags_text = ", ".join("--" + name.replace("_", "-") for name in unsupported)
+            raise ModelError(
+                f"{flags_text} do(es) not apply to a streamed log (one CM pass with a fixed "
+                "gain; refining would re-read the file per iteration): remove them, or put a "
+                "filter_gain from an earlier estimate in the model file."
+            )
+        model, extras = read_model(args.model)
+        log = open_streamed_log(args.data, model)
+        if "filter_gain" in extras:
+            gain, source = extras["filter_gain"], "the model file's filter_gain"
+        else:
+            Q0 = extras.get("Q0", np.eye(model.n_noise))
+            R0 = extras.get("R0", np.eye(model.n_outputs))
+            gain, source = steady_state_gain(model, Q0, R0).filter_gain, "the gain of Q0, R0"
+        est = streamed_cm(
+            model,
+            log,
+            gain,
+            structure=NoiseStructure(Q=args.q_structure, R=args.r_structure),
+            n_lags=options.get("n_lags"),
+            burn_in=options.get("burn_in"),
+            chunk_rows=args.chunk_rows or DEFAULT_CHUNK_ROWS,
+            progress=_progress_bar if sys.stderr.isatty() else None,
+        )
+    except NoiseCovError as exc:
+        print(f"noisecov: {exc}", file=sys.stderr)
+        return 2
+    text = f"data: {log.n_samples} samples streamed from {args.data}; one CM pass with {source}"
+    payload = {**est.to_dict(), "data": {"n_samples": log.n_samples, "streamed": True}}
+    return _emit(text + "\n" + est.summary(), payload, args.json)
 
 
 def _observed_line(z: Any) -> tuple[str, dict[str, int]] | None:
