@@ -341,15 +341,18 @@ class _OpenLog:
         )
         self.expected = self.expected + sums
 
-    def add_pairs(self, config: _Config, e: FloatArray, w: FloatArray) -> None:
-        """The lag products of the innovations ``e`` (zero where missing, weights ``w``)
-        of the next stretch, paired with the carried tail, into the batches."""
+    def add_pairs(self, config: _Config, e: FloatArray, w: FloatArray | None) -> None:
+        """The lag products of the innovations ``e`` (zero where missing, weights ``w``;
+        None: every entry observed) of the next stretch, paired with the carried tail,
+        into the batches."""
         lags, burn = config.n_lags, self.burn_in
         start, c = self.steps, e.shape[0]
         self._make_room(start + c - 1 - burn)
-        ext_e = np.concatenate([self.tail_e, e])
-        ext_w = np.concatenate([self.tail_w, w])
-        complete = bool(np.all(ext_w == 1.0))
+        ext_e = np.concatenate([self.tail_e, e]) if self.tail_e.shape[0] else e
+        complete = w is None and bool(np.all(self.tail_w == 1.0))
+        ext_w = None
+        if not complete:
+            ext_w = np.concatenate([self.tail_w, np.ones_like(e) if w is None else w])
         origin = start - self.tail_e.shape[0]  # the log's index of ext_e[0]
         for j in range(lags):
             k0, k1 = max(start - j, burn, origin), start + c - j  # earlier samples [k0, k1)
@@ -359,7 +362,7 @@ class _OpenLog:
             first, sums = _batch_products(
                 ext_e[a + j : b + j], ext_e[a:b], k0 - burn, self.batch_length
             )
-            if complete:
+            if ext_w is None:
                 counts = _batch_rows(b - a, k0 - burn, self.batch_length)[:, None, None]
             else:
                 _, counts = _batch_products(
@@ -370,7 +373,15 @@ class _OpenLog:
             self.batch_counts[first : first + sums.shape[0], j] += counts
         keep = max(lags - 1, 0)
         self.tail_e = ext_e[ext_e.shape[0] - min(keep, ext_e.shape[0]) :].copy()
-        self.tail_w = ext_w[ext_w.shape[0] - min(keep, ext_w.shape[0]) :].copy()
+        if ext_w is None:
+            self.tail_w = np.ones_like(self.tail_e)
+        else:
+            self.tail_w = ext_w[ext_w.shape[0] - min(keep, ext_w.shape[0]) :].copy()
+
+    def add_range(self, low: FloatArray, high: FloatArray, seen: FloatArray) -> None:
+        """The observed range of each output so far (a constant one is a dead sensor)."""
+        self.low, self.high = np.fmin(self.low, low), np.fmax(self.high, high)
+        self.seen = self.seen + seen
 
     def _make_room(self, last_earlier: int) -> None:
         """Double the batch length until the batches up to ``last_earlier`` (pairs after the
@@ -388,6 +399,24 @@ class _OpenLog:
             pad = np.zeros((more, *self.batch_sums.shape[1:]))
             self.batch_sums = np.concatenate([self.batch_sums, pad])
             self.batch_counts = np.concatenate([self.batch_counts, pad])
+
+
+def column_range(pattern: ObservedPattern) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Smallest and largest observed value and the observed count of each output.
+
+    Column by column: numpy's reductions along axis 0 of a narrow ``(N, p)`` array are
+    an order of magnitude slower than over each contiguous-strided column.
+    """
+    p = pattern.observed.shape[-1]
+    low, high, seen = np.full(p, np.inf), np.full(p, -np.inf), np.zeros(p)
+    complete = bool(pattern.observed.all())
+    for j in range(p):
+        column = pattern.filled[:, j]
+        if not complete:
+            column = column[pattern.observed[:, j]]
+        if column.size:
+            low[j], high[j], seen[j] = column.min(), column.max(), column.size
+    return low, high, seen
 
 
 def _batch_products(
@@ -580,7 +609,10 @@ class CMStatistics:
             raise DataError(
                 "inputs contain NaN or infinite values; known inputs must be known at every step."
             )
-        pattern = ObservedPattern.of(z)
+        if np.isnan(z).any():
+            pattern = ObservedPattern.of(z)
+        else:  # a complete chunk: nothing to fill (z is only read)
+            pattern = ObservedPattern(np.ones(z.shape, dtype=bool), z)
         if self._scale is None and pattern.n_observed:
             self._scale = data_scale(pattern.filled, observed_rms(pattern))
         self._advance(pattern, u)
@@ -611,14 +643,12 @@ class CMStatistics:
                 "the innovations of this chunk overflow: the filter diverged (x0 far from the "
                 "state of the first measurement, or a gain that is unstable through the gaps)."
             )
-        log.add_pairs(config, np.asarray(e), observed.astype(np.float64))
+        complete = not log.gapped  # a chunk without gaps in a log without any so far
+        log.add_pairs(config, np.asarray(e), None if complete else observed.astype(np.float64))
         log.x = np.asarray(x_next) * scale
         log.steps += observed.shape[0]
         log.n_missing += int(observed.size - np.count_nonzero(observed))
-        with np.errstate(invalid="ignore"):
-            log.low = np.fmin(log.low, np.where(observed, pattern.filled, np.inf).min(axis=0))
-            log.high = np.fmax(log.high, np.where(observed, pattern.filled, -np.inf).max(axis=0))
-        log.seen = log.seen + observed.sum(axis=0)
+        log.add_range(*column_range(pattern))
 
     def new_log(self, x0: ArrayLike | None = None, *, burn_in: int | None = None) -> None:
         """Close the open log; the next chunks belong to a new one.

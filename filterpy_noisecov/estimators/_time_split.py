@@ -28,12 +28,19 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._arguments import as_inputs
-from .._innovations import end_state
+from .._innovations import ObservedPattern, end_state
 from .._linalg import FloatArray
 from .._validation import as_time_series
 from ..exceptions import DataError
 from ._memo import gain_facts
-from ._statistics import MAX_STORED_BATCHES, _batch_products, _batch_rows, _Config, _OpenLog
+from ._statistics import (
+    MAX_STORED_BATCHES,
+    _batch_products,
+    _batch_rows,
+    _Config,
+    _OpenLog,
+    column_range,
+)
 
 __all__ = [
     "Segment",
@@ -152,12 +159,10 @@ def segment(
             f"the innovations of samples {start}..{start + z.shape[0]} overflow: the filter "
             "diverged (x0 far from the state of the first measurement)."
         )
-    log.add_pairs(config, e, np.ones_like(e))
+    log.add_pairs(config, e, None)
     log.x = np.asarray(x_next) * scale
     log.steps = start + z.shape[0]
-    if z.shape[0]:
-        log.low, log.high = z.min(axis=0), z.max(axis=0)
-    log.seen = np.full(z.shape[1], float(z.shape[0]))
+    log.add_range(*column_range(ObservedPattern(np.ones(z.shape, dtype=bool), z)))
     keep = max(config.n_lags - 1, 0)
     return Segment(log, start, e[:keep].copy())
 
@@ -182,9 +187,8 @@ def joined(config: _Config, a: Segment | None, b: Segment | None) -> Segment | N
     tail = np.concatenate([first.tail_e, second.tail_e])
     log.tail_e = tail[tail.shape[0] - min(keep, tail.shape[0]) :].copy()
     log.tail_w = np.ones_like(log.tail_e)
-    log.low = np.fmin(first.low, second.low)
-    log.high = np.fmax(first.high, second.high)
-    log.seen = first.seen + second.seen
+    log.add_range(first.low, first.high, first.seen)
+    log.add_range(second.low, second.high, second.seen)
     head = np.concatenate([a.head_e, b.head_e])[:keep]
     return Segment(log, a.start, head)
 
