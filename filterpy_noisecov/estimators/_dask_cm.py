@@ -21,23 +21,19 @@ from __future__ import annotations
 
 import importlib
 import itertools
-import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from .._arguments import as_initial_state
 from .._linalg import FloatArray
 from .._model import LinearModel
 from .._result import CMEstimate
-from .._validation import as_time_series, data_scale
-from .._warnings import warn
-from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
-from ._cm_gaps import _reissue_summary, _stacked, observed_rms
-from ._fleet import BURN_IN_WARN
-from ._memo import gain_facts
+from .._validation import data_scale
+from ..exceptions import DataError, DimensionError, ModelError
+from ._cm_checks import check_start
+from ._cm_gaps import _stacked, observed_rms
 from ._registry import Data
 from ._statistics import CMStatistics, _Config, _OpenLog, _Pool
 from ._time_split import (
@@ -50,7 +46,7 @@ from ._time_split import (
     zero_start_end,
 )
 
-__all__ = ["DaskFleet", "DaskPass", "is_dask_array", "is_dask_data", "stream_dask"]
+__all__ = ["HEAD_ROWS", "batched_dask", "is_dask_array", "is_dask_data", "stream_dask"]
 
 #: Rows of each log read up front for the start-up check and the data's scale.
 HEAD_ROWS = 4096
@@ -128,8 +124,11 @@ def _segment_task(
     batch_length: int,
     scale: float,
     where: str,
+    check: bool = False,
 ) -> Segment | None:
     chunk, inputs = checked_chunk(config, z, u, where)
+    if check and not np.isnan(chunk).any():  # a log's first chunk: in-memory CM's check
+        check_start(config.model, chunk, inputs, states[0], float(np.sqrt(np.mean(chunk**2))))
     return segment(config, chunk, inputs, states[index], start, burn_in, batch_length, scale)
 
 
@@ -181,11 +180,13 @@ def _log_graph(
     offset: int,
     burn_in: int,
     batch_length: int,
-    scale: float,
+    scale: Any,
     name: str,
+    check_start_of_log: bool = False,
 ) -> Any:
     """Delayed :class:`Segment` of log ``z`` from prior state ``x0`` at sample ``offset``
-    (None when it has a missing entry)."""
+    (None when it has a missing entry); ``check_start_of_log``: refuse an ``x0`` far from
+    the first measurement, as in-memory CM does."""
     dask = _module("dask")
 
     lengths = [int(c) for c in z.chunks[0]]
@@ -217,6 +218,7 @@ def _log_graph(
             batch_length,
             scale,
             f"{name}[{bounds[c]}:{bounds[c + 1]}]",
+            check_start_of_log and c == 0,
         )
         for c in range(len(lengths))
     ]
@@ -290,7 +292,7 @@ def stream_dask(stats: CMStatistics, measurements: Any, inputs: Any = None) -> N
         _streamed(stats, z, u)
         return
     head = np.zeros((0, config.model.n_outputs))
-    whole = joined(config, Segment(earlier, seg.start - log.steps + log.steps, head), seg)
+    whole = joined(config, Segment(earlier, 0, head), seg)
     assert whole is not None
     whole.log.n_missing = log.n_missing
     stats._log = whole.log
@@ -306,226 +308,6 @@ def _coarsened_to(log: _OpenLog, length: int) -> _OpenLog:
         out.batch_counts = _pairs_merged(out.batch_counts)
         out.batch_length *= 2
     return out
-
-
-# --- estimate(model, dask logs): CM's pass over a fleet of them ---------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class DaskFleet:
-    """Dask logs (one, or a list) with their inputs, starts and first rows (read once)."""
-
-    logs: tuple[Any, ...]
-    inputs: tuple[Any, ...]
-    starts: tuple[FloatArray, ...]
-    heads: tuple[FloatArray, ...]
-    single: bool
-
-    @classmethod
-    def of(
-        cls,
-        model: LinearModel,
-        data: Data,
-        check_start: Callable[[LinearModel, FloatArray, FloatArray, FloatArray, float], None],
-    ) -> DaskFleet:
-        model.require_time_invariant("dask arrays (CM over chunks)")
-        single = is_dask_array(data.measurements)
-        entries = [data.measurements] if single else list(data.measurements)  # type: ignore[arg-type]
-        n, p = len(entries), model.n_outputs
-        names = ["measurements"] if single else [f"measurements[{i}]" for i in range(n)]
-        x0s = [data.x0] if single else _listed(data.x0, "x0", n)
-        us = [data.inputs] if single else _listed(data.inputs, "inputs", n)
-        logs = [_as_log(z, name, p) for z, name in zip(entries, names, strict=True)]
-        inputs = [
-            _aligned_inputs(model, u, z, name) for u, z, name in zip(us, logs, names, strict=True)
-        ]
-        starts = [as_initial_state(model, x0, ()) for x0 in x0s]
-        heads = _heads(logs)
-        for z, head, u, start, name in zip(logs, heads, inputs, starts, names, strict=True):
-            if z.shape[0] == 0:
-                raise DataError(f"{name} has no samples.")
-            rows = f"{name}[:{head.shape[0]}]"
-            as_time_series(head, rows, p, channel_name="n_outputs", allow_missing=True)
-            observed = ~np.isnan(head)
-            if observed.all():
-                u0 = np.zeros((1, 0)) if u is None else np.asarray(u[:1], dtype=np.float64)
-                rms = float(np.sqrt(np.mean(head**2)))
-                check_start(model, head[:1], u0, np.asarray(start), rms)
-        return cls(tuple(logs), tuple(inputs), tuple(starts), tuple(heads), single)
-
-    @property
-    def shortest(self) -> int:
-        return int(min(z.shape[0] for z in self.logs))
-
-    @property
-    def any_missing(self) -> bool:
-        """Missing entries among the first rows read (the rest is not read here)."""
-        return any(bool(np.isnan(h).any()) for h in self.heads)
-
-    def reporting_share(self) -> FloatArray:
-        observed = sum(np.count_nonzero(~np.isnan(h), axis=0) for h in self.heads)
-        total = sum(h.shape[0] for h in self.heads)
-        return np.asarray(observed / total, dtype=np.float64)
-
-
-def _listed(value: Any, name: str, n: int) -> list[Any]:
-    if value is None:
-        return [None] * n
-    if isinstance(value, (list, tuple)) and len(value) == n:
-        return list(value)
-    raise DimensionError(
-        f"{name} for a list of {n} logs must be a list with one entry per log (or None), "
-        f"got {type(value).__name__}; e.g. {name}=[{name}_0, {name}_1, ...]."
-    )
-
-
-@dataclass(frozen=True, eq=False)
-class DaskPass:
-    """One pooled CM pass over dask logs for a given gain (the interface of CM's passes)."""
-
-    model: LinearModel
-    fleet: DaskFleet
-    lags: int
-    fixed_burn: int | None
-    options: Any
-    refining: bool
-    recorded: dict[str, Any]
-
-    @classmethod
-    def of(
-        cls,
-        model: LinearModel,
-        fleet: DaskFleet,
-        options: Any,
-        refining: bool,
-        recorded: dict[str, Any],
-    ) -> DaskPass:
-        from ._memo import default_lags
-
-        lags = default_lags(model) if recorded["n_lags"] is None else recorded["n_lags"]
-        per_log = options.per_log
-        if not isinstance(per_log, (bool, np.bool_)):
-            raise ModelError(f"per_log must be True or False, got {per_log!r}.")
-        if fleet.single and per_log:
-            raise ModelError(
-                "per_log=True applies to a list of logs; a single dask log has no other estimate."
-            )
-        recorded = recorded | {"n_lags": lags}
-        if not fleet.single:
-            recorded = recorded | {"per_log": bool(per_log)}
-        return cls(model, fleet, lags, options.burn_in, options, refining, recorded)
-
-    def __call__(self, gain: FloatArray, source: str) -> CMEstimate:
-        """The pooled estimate with filter gain ``gain`` (and each log's, with per_log)."""
-        dask = _module("dask")
-
-        o, fleet = self.options, self.fleet
-        template = CMStatistics(
-            self.model,
-            filter_gain=gain,
-            n_lags=self.lags,
-            burn_in=self.fixed_burn,
-            structure=o.structure,
-            rank_rtol=self.recorded["rank_rtol"],
-        )
-        config = template._config
-        config_d = dask.delayed(config)
-        burns = self._burn_ins(gain)
-        closed = []
-        closed_task = dask.delayed(_closed_task, pure=True)
-        for i, (z, u, start, head, burn) in enumerate(
-            zip(fleet.logs, fleet.inputs, fleet.starts, fleet.heads, burns, strict=True)
-        ):
-            scale = _head_scale(head) or 1.0
-            length = batch_length_for(config, z.shape[0], burn)
-            name = "measurements" if fleet.single else f"measurements[{i}]"
-            seg = _log_graph(config, config_d, z, u, start, 0, burn, length, scale, name)
-            closed.append(closed_task(config_d, seg, scale))
-        per_log = bool(self.recorded.get("per_log", False))
-        if per_log:
-            parts = list(dask.compute(*closed))
-        else:
-            parts = [dask.compute(_tree(_pooled_task, config_d, closed))[0]]
-        if any(part is None for part in parts):  # a log with gaps: each log on its own, in order
-            parts = self._with_gaps(template, burns, per_log)
-        stats = [_as_statistics(template, part) for part in parts]
-        pooled = stats[0]
-        for more in stats[1:]:
-            pooled = pooled.merge(more)
-        burn_record = self.fixed_burn if self.fixed_burn is not None else _burn_record(burns)
-        recorded = self.recorded | {"gain": source, "burn_in": burn_record}
-        est = pooled._solve(o.constraint, recorded["rank_rtol"], recorded)
-        if not per_log:
-            return est
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            each = tuple(
-                part._solve(o.constraint, recorded["rank_rtol"], recorded | {"burn_in": burn})
-                for part, burn in zip(stats, burns, strict=True)
-            )
-        _reissue_summary(caught, len(stats))
-        return replace(est, per_log=each)
-
-    def _with_gaps(
-        self, template: CMStatistics, burns: list[int], per_log: bool
-    ) -> list[tuple[float, _Pool] | None]:
-        """Every log's statistics again, logs with gaps streamed chunk by chunk in order
-        (the graph's results for gap-free logs are not kept: simpler, and rare)."""
-        dask = _module("dask")
-
-        config = template._config
-        config_d = dask.delayed(config)
-        out: list[tuple[float, _Pool] | None] = []
-        fleet = self.fleet
-        for i, (z, u, start, head, burn) in enumerate(
-            zip(fleet.logs, fleet.inputs, fleet.starts, fleet.heads, burns, strict=True)
-        ):
-            scale = _head_scale(head) or 1.0
-            length = batch_length_for(config, z.shape[0], burn)
-            name = "measurements" if fleet.single else f"measurements[{i}]"
-            seg = _log_graph(config, config_d, z, u, start, 0, burn, length, scale, name)
-            (part,) = dask.compute(dask.delayed(_closed_task)(config_d, seg, scale))
-            if part is None:
-                stats = template._empty_like()
-                stats.new_log(start, burn_in=burn)
-                _streamed(stats, z, u)
-                stats._close_open_log()
-                part = (1.0 if stats._scale is None else stats._scale, stats._pool)
-            out.append(part)
-        if per_log:
-            return out
-        pooled = _pooled_task(config, *out)
-        return [pooled]
-
-    def _burn_ins(self, gain: FloatArray) -> list[int]:
-        """Each log's burn-in: the given one, or in-memory CM's default for its length."""
-        lengths = [int(z.shape[0]) for z in self.fleet.logs]
-        if self.fixed_burn is not None:
-            return [self.fixed_burn] * len(lengths)
-        facts = gain_facts(self.model, gain)
-        burns = [facts.burn_in(n) for n in lengths]
-        left = [facts.transient_left(b) for b in burns]
-        short = [i for i, share in enumerate(left) if share > BURN_IN_WARN]
-        if short:
-            warn(
-                f"{len(short)} of {len(burns)} logs are short for this filter's start-up (log "
-                f"{short[0]} first): the default burn-in (10 % of each log) leaves up to "
-                f"{100 * max(left):.0f} % of the initial error; the estimate may be biased by "
-                "x0: give x0 near each log's first state, a faster filter gain, or burn_in=...",
-                ShortLogWarning,
-            )
-        return burns
-
-
-def _burn_record(burns: list[int]) -> int | tuple[int, ...]:
-    return burns[0] if len(burns) == 1 else tuple(burns)
-
-
-def _as_statistics(template: CMStatistics, part: tuple[float, _Pool] | None) -> CMStatistics:
-    assert part is not None
-    stats = template._empty_like()
-    stats._scale, stats._pool = part
-    return stats
 
 
 # --- (n_runs, N, p): one estimate per run, as in memory -----------------------------------

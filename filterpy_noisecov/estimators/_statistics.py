@@ -708,11 +708,16 @@ class CMStatistics:
 
     def _empty_like(self) -> CMStatistics:
         """A fresh accumulator of the same configuration (no checks repeated)."""
-        out = object.__new__(CMStatistics)
-        out._config = self._config
+        return CMStatistics._of_config(self._config)
+
+    @classmethod
+    def _of_config(cls, config: _Config) -> CMStatistics:
+        """A fresh accumulator of a checked configuration."""
+        out = object.__new__(cls)
+        out._config = config
         out._scale = None
-        out._pool = _Pool.empty(self._config)
-        out._log = _OpenLog.start(self._config, np.zeros(self.model.n_states), self.burn_in)
+        out._pool = _Pool.empty(config)
+        out._log = _OpenLog.start(config, np.zeros(config.model.n_states), config.burn_in)
         return out
 
     # --- solving ----------------------------------------------------------------------

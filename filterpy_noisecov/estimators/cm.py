@@ -48,7 +48,8 @@ from .._validation import (
 from ..exceptions import DataError, DimensionError, ModelError, UnstableFilterError
 from ._cm_checks import check_start, warn_capped_burn_in
 from ._cm_gaps import GappedPass, cm_from_gapped_innovations, time_varying_gains
-from ._dask_cm import DaskFleet, DaskPass, batched_dask, is_dask_array, is_dask_data
+from ._dask_cm import batched_dask, is_dask_array, is_dask_data
+from ._dask_fleet import DaskFleet, DaskPass
 from ._design import (
     DEFAULT_RANK_RTOL,
     check_rank_rtol,
@@ -283,7 +284,10 @@ def _run_fleet(model: LinearModel, data: Data, o: CMOptions) -> CMEstimate:
     """CM pooled over a list of logs (see :mod:`filterpy_noisecov.estimators._fleet`)."""
     fleet: Fleet | DaskFleet
     one_pass: FleetPass | DaskPass
-    fleet = (DaskFleet if is_dask_data(data.measurements) else Fleet).of(model, data, check_start)
+    if is_dask_data(data.measurements):
+        fleet = DaskFleet.of(model, data)
+    else:
+        fleet = Fleet.of(model, data, check_start)
     share = fleet.reporting_share() if fleet.any_missing else None
     gain, source, notes = _gapped_gain(model, o, fleet.shortest)
     refining = check_refine(o.refine, False)  # one pooled estimate: refinable
