@@ -2,7 +2,9 @@
 
 Writes ``DIR/<name>.json`` and ``DIR/<name>.md`` per benchmark and prints the
 Markdown tables. ``--quick`` (under a minute) is smoke-tested in CI; the
-figures quoted in the docs come from the default full run.
+figures quoted in the docs come from the default run, and ``--full`` adds the
+large cases of the benchmarks that have them (``dask``: a 3.2 GB log out of
+core and a fleet of 10^4 logs).
 """
 
 from __future__ import annotations
@@ -12,12 +14,14 @@ import json
 import platform
 import sys
 import time
+from inspect import signature
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_accuracy
 import bench_cm
+import bench_dask
 import bench_floor
 import bench_gaps
 import bench_mle
@@ -42,6 +46,7 @@ BENCHMARKS = {
     "floor_design": floor_design,
     "floor_psd": floor_psd,
     "gaps": bench_gaps,
+    "dask": bench_dask,
 }
 
 
@@ -68,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="small sizes, under a minute")
-    mode.add_argument("--full", action="store_true", help="full sizes (the default)")
+    mode.add_argument("--full", action="store_true", help="the default sizes, plus the large cases")
     parser.add_argument(
         "--out", default=str(Path(__file__).resolve().parent / "results"), help="output folder"
     )
@@ -81,10 +86,11 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.only or BENCHMARKS:
         module = BENCHMARKS[name]
         t0 = time.perf_counter()
-        result = module.run(quick=args.quick)
+        large = {"full": True} if args.full and "full" in signature(module.run).parameters else {}
+        result = module.run(quick=args.quick, **large)
         payload = {
             "benchmark": name,
-            "mode": "quick" if args.quick else "full",
+            "mode": "quick" if args.quick else ("full, large cases" if large else "full"),
             "machine": machine(),
             "wall_seconds": time.perf_counter() - t0,
             "result": result,

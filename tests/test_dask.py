@@ -217,3 +217,25 @@ def test_the_core_does_not_import_dask():
         "assert 'dask' not in sys.modules, sorted(k for k in sys.modules if 'dask' in k)\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("per_log", [False, True])
+def test_mixed_fleet_of_grouped_chunked_and_gapped_logs(per_log):
+    rng = np.random.default_rng(16)
+    logs = [_log(int(n), 30 + i) for i, n in enumerate(rng.integers(300, 2000, size=12))]
+    logs[3][100:130] = np.nan  # a gap in a single-chunk log (grouped)
+    logs[7][50:60, 0] = np.nan  # and in a chunked one (streamed in order)
+    chunked = {5, 7, 9}
+    given = [
+        da.from_array(z, chunks=(250 if i in chunked else z.shape[0], 2))
+        for i, z in enumerate(logs)
+    ]
+    L = [[0.3, 0.0], [0.0, 0.3]]
+    kw = {"filter_gain": L, "burn_in": 30, "n_lags": 4, "per_log": per_log}
+    want = estimate(MODEL, logs, **kw)
+    got = estimate(MODEL, given, **kw)
+    _same_estimate(got, want)
+    if per_log:
+        assert len(got.per_log) == len(logs)
+        for g, w in zip(got.per_log, want.per_log, strict=True):
+            _same_estimate(g, w)

@@ -191,8 +191,8 @@ def _log_graph(
 
     lengths = [int(c) for c in z.chunks[0]]
     bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
-    z_blocks = z.to_delayed().ravel()
-    u_blocks = u.to_delayed().ravel() if u is not None else [None] * len(lengths)
+    z_blocks = z.to_delayed(optimize_graph=False).ravel()
+    u_blocks = u.to_delayed(optimize_graph=False).ravel() if u is not None else [None] * len(lengths)
     if len(lengths) == 1:
         states: Any = [x0]
     else:

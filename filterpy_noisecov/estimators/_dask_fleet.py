@@ -236,7 +236,7 @@ class DaskPass:
 
         def close_group() -> None:
             if group:
-                pick = [[fleet.logs[i].to_delayed().ravel()[0] for i in group]]
+                pick = [[fleet.logs[i].to_delayed(optimize_graph=False).ravel()[0] for i in group]]
                 pick += [[_block(fleet.inputs[i]) for i in group]]
                 args = (
                     [fleet.starts[i] for i in group],
@@ -336,7 +336,7 @@ class DaskPass:
 
 
 def _block(u: Any) -> Any:
-    return None if u is None else u.to_delayed().ravel()[0]
+    return None if u is None else u.to_delayed(optimize_graph=False).ravel()[0]
 
 
 def _listed_part(config: _Config, seg: Any, scale: float) -> list[Part]:
