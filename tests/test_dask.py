@@ -111,6 +111,13 @@ def test_streamed_dask_chunks_equal_the_sequential_stream():
     mixed.update(da.from_array(rest, chunks=(_random_chunks(rest.shape[0], rng), 2)))
     _same_estimate(mixed.estimate(), sequential.estimate())
     assert mixed.n_samples == sequential.n_samples
+    # the batch sums (batch-means errors once gapped logs join) sit on the same grid
+    got, want = mixed._log, sequential._log
+    assert got.batch_length == want.batch_length
+    _close(got.batch_sums, want.batch_sums)
+    _close(got.batch_counts, want.batch_counts)
+    _close(got.tail_e, want.tail_e)
+    _close(got.x, want.x)
 
 
 def test_merged_dask_accumulators_equal_the_pooled_fleet():

@@ -154,7 +154,11 @@ def _pooled_task(config: _Config, *parts: tuple[float, _Pool] | None) -> tuple[f
 
 
 def _closed_task(config: _Config, seg: Segment | None, scale: float) -> tuple[float, _Pool] | None:
-    return None if seg is None else (scale, seg.log.closed(config))
+    if seg is None:
+        return None
+    if seg.offset or seg.start:
+        raise ValueError(f"a whole log starts at sample 0, batch 0, not {seg.start}, {seg.offset}")
+    return (scale, seg.log.closed(config))
 
 
 def _tree(combine: Callable[..., Any], config: Any, parts: list[Any], fan_in: int = 8) -> Any:
@@ -192,7 +196,9 @@ def _log_graph(
     lengths = [int(c) for c in z.chunks[0]]
     bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
     z_blocks = z.to_delayed(optimize_graph=False).ravel()
-    u_blocks = u.to_delayed(optimize_graph=False).ravel() if u is not None else [None] * len(lengths)
+    u_blocks = (
+        u.to_delayed(optimize_graph=False).ravel() if u is not None else [None] * len(lengths)
+    )
     if len(lengths) == 1:
         states: Any = [x0]
     else:
@@ -293,7 +299,8 @@ def stream_dask(stats: CMStatistics, measurements: Any, inputs: Any = None) -> N
         return
     head = np.zeros((0, config.model.n_outputs))
     whole = joined(config, Segment(earlier, 0, head), seg)
-    assert whole is not None
+    if whole is None or whole.offset:
+        raise ValueError("the open log and its continuation did not join from batch 0")
     whole.log.n_missing = log.n_missing
     stats._log = whole.log
 

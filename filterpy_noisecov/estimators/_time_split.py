@@ -58,14 +58,16 @@ class Segment:
     """The statistics of samples ``[start, log.steps)`` of one log, filtered from the true
     state at ``start``.
 
-    ``log`` is an open log whose batches sit on the whole log's grid (zeros before the
-    segment) and whose ``tail_e`` holds the last ``n_lags - 1`` innovations; ``head_e``
-    holds the first ``n_lags - 1`` (scaled units, as the log's).
+    ``log`` is an open log whose batches sit on the whole log's grid from batch
+    ``offset`` on (the earlier batches hold none of its pairs, and are not sent around)
+    and whose ``tail_e`` holds the last ``n_lags - 1`` innovations; ``head_e`` holds the
+    first ``n_lags - 1`` (scaled units, as the log's).
     """
 
     log: _OpenLog
     start: int
     head_e: FloatArray
+    offset: int = 0
 
     @property
     def stop(self) -> int:
@@ -164,7 +166,9 @@ def segment(
     log.steps = start + z.shape[0]
     log.add_range(*column_range(ObservedPattern(np.ones(z.shape, dtype=bool), z)))
     keep = max(config.n_lags - 1, 0)
-    return Segment(log, start, e[:keep].copy())
+    offset = max(start - burn_in, 0) // batch_length  # its pairs' first batch
+    log.batch_sums, log.batch_counts = log.batch_sums[offset:], log.batch_counts[offset:]
+    return Segment(log, start, e[:keep].copy(), offset)
 
 
 def joined(config: _Config, a: Segment | None, b: Segment | None) -> Segment | None:
@@ -177,20 +181,22 @@ def joined(config: _Config, a: Segment | None, b: Segment | None) -> Segment | N
         )
     keep = max(config.n_lags - 1, 0)
     first, second = a.log, b.log
-    size = max(first.batch_sums.shape[0], second.batch_sums.shape[0])
-    sums = _padded(first.batch_sums, size) + _padded(second.batch_sums, size)
-    counts = _padded(first.batch_counts, size) + _padded(second.batch_counts, size)
+    offset = min(a.offset, b.offset)
+    size = max(a.offset + first.batch_sums.shape[0], b.offset + second.batch_sums.shape[0])
     log = _OpenLog.start(config, second.x, first.burn_in)
     log.batch_length, log.steps = first.batch_length, second.steps
-    log.batch_sums, log.batch_counts = sums, counts
-    _add_straddling(config, log, first.tail_e, b.head_e, b.start)
+    log.batch_sums, log.batch_counts = config.zeros(size - offset), config.zeros(size - offset)
+    for part, at in ((first, a.offset - offset), (second, b.offset - offset)):
+        log.batch_sums[at : at + part.batch_sums.shape[0]] += part.batch_sums
+        log.batch_counts[at : at + part.batch_counts.shape[0]] += part.batch_counts
+    _add_straddling(config, log, first.tail_e, b.head_e, b.start, offset)
     tail = np.concatenate([first.tail_e, second.tail_e])
     log.tail_e = tail[tail.shape[0] - min(keep, tail.shape[0]) :].copy()
     log.tail_w = np.ones_like(log.tail_e)
     log.add_range(first.low, first.high, first.seen)
     log.add_range(second.low, second.high, second.seen)
     head = np.concatenate([a.head_e, b.head_e])[:keep]
-    return Segment(log, a.start, head)
+    return Segment(log, a.start, head, offset)
 
 
 def _padded(batches: FloatArray, size: int) -> FloatArray:
@@ -201,10 +207,16 @@ def _padded(batches: FloatArray, size: int) -> FloatArray:
 
 
 def _add_straddling(
-    config: _Config, log: _OpenLog, tail: FloatArray, head: FloatArray, boundary: int
+    config: _Config,
+    log: _OpenLog,
+    tail: FloatArray,
+    head: FloatArray,
+    boundary: int,
+    offset: int,
 ) -> None:
     """Add the pairs whose earlier innovation is in ``tail`` (just before ``boundary``) and
-    whose later one is in ``head`` (from ``boundary`` on), onto the log's batch grid."""
+    whose later one is in ``head`` (from ``boundary`` on), onto the log's batch grid (its
+    arrays start at batch ``offset``)."""
     T, H = tail.shape[0], head.shape[0]
     if not T or not H:
         return
@@ -217,6 +229,7 @@ def _add_straddling(
         a, b = k0 - origin, k1 - origin
         first, sums = _batch_products(ext[a + j : b + j], ext[a:b], k0 - burn, length)
         counts = _batch_rows(b - a, k0 - burn, length)[:, None, None]
+        first -= offset
         need = first + sums.shape[0]
         if need > log.batch_sums.shape[0]:
             log.batch_sums = _padded(log.batch_sums, need)
