@@ -13,6 +13,7 @@ from ._validation import batch_size
 from .estimators import cm as _cm  # noqa: F401 - registers "cm"
 from .estimators import mle as _mle  # noqa: F401 - registers "mle"
 from .estimators import threeom as _threeom  # noqa: F401 - registers "threeom" and "ekf"
+from .estimators._dask_cm import is_dask_data
 from .estimators._fleet import fleet_error, is_fleet
 from .estimators._registry import Data, get, make_options, methods
 from .exceptions import ModelError
@@ -93,6 +94,12 @@ def estimate(
     ('threeom', (200, 1, 1))
     """
     estimator = get(method)
+    if estimator.name != "cm" and is_dask_data(measurements):
+        raise ModelError(
+            f"measurements is a dask array (or a list with one), which method={estimator.name!r} "
+            "does not take: the correlation method (method='cm') runs on dask, chunk by chunk; "
+            "for this method load the log into memory first (numpy.asarray(z))."
+        )
     fleet = isinstance(model, LinearModel) and is_fleet(measurements, model.n_outputs)
     if fleet and not estimator.fleets:
         raise fleet_error(estimator.name)

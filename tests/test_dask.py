@@ -16,7 +16,7 @@ import pytest
 from filterpy_noisecov import CMStatistics, LinearModel, estimate, estimate_cm, simulate
 from filterpy_noisecov.estimators._statistics import _Config
 from filterpy_noisecov.estimators._time_split import boundary_states, zero_start_end
-from filterpy_noisecov.exceptions import DataError, DimensionError
+from filterpy_noisecov.exceptions import DataError, DimensionError, ModelError
 
 da = pytest.importorskip("dask.array")
 dask = pytest.importorskip("dask")
@@ -211,6 +211,13 @@ def test_bad_dask_input_is_refused_with_the_fix():
         estimate(MODEL, da.from_array(bad, chunks=(1000, 2)), **GUESS)
     with pytest.raises(DataError, match="x0 puts the first innovation"):
         estimate(MODEL, da.from_array(z, chunks=(1000, 2)), **GUESS, x0=[1e12, 0.0])
+
+
+@pytest.mark.parametrize("method", ["mle", "threeom"])
+def test_other_methods_refuse_dask_with_the_fix(method):
+    lazy = da.from_array(_log(500, 17), chunks=(100, 2))
+    with pytest.raises(ModelError, match=r"method='cm'.*numpy.asarray"):
+        estimate(MODEL, lazy, method=method, **GUESS)
 
 
 def test_the_core_does_not_import_dask():
