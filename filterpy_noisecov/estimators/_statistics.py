@@ -49,7 +49,6 @@ from .._innovations import (
 )
 from .._linalg import FloatArray, power_stack, project_psd
 from .._model import (
-    CovarianceStructure,
     LinearModel,
     NoiseStructure,
     ResolvedStructure,
@@ -810,7 +809,9 @@ class CMStatistics:
         ----------
         file : str, path or binary file object
         """
-        arrays: dict[str, Any] = _arrays_of(self)
+        from ._statistics_files import arrays_of
+
+        arrays: dict[str, Any] = arrays_of(self)
         np.savez(file, **arrays)
 
     @classmethod
@@ -830,18 +831,20 @@ class CMStatistics:
         FileFormatError
             Not a statistics file, or one of another file version.
         """
+        from ._statistics_files import from_arrays, where
+
         try:
             data = np.load(file, allow_pickle=False)
         except (OSError, ValueError, EOFError) as err:
-            raise FileFormatError(f"{_where(file)} is not a CMStatistics file: {err}") from None
+            raise FileFormatError(f"{where(file)} is not a CMStatistics file: {err}") from None
         if not isinstance(data, np.lib.npyio.NpzFile):
             raise FileFormatError(
-                f"{_where(file)} is not a CMStatistics file (an .npy array, not an .npz "
+                f"{where(file)} is not a CMStatistics file (an .npy array, not an .npz "
                 "archive); write one with CMStatistics.save."
             )
         with data:
             arrays = {key: data[key] for key in data.files}
-        return _from_arrays(arrays, file)
+        return from_arrays(arrays, file)
 
 
 def _empty_chunk(measurements: ArrayLike, p: int) -> bool:
@@ -978,156 +981,3 @@ def _batch_covariance(C: FloatArray, batches: _Pool, counts: FloatArray) -> Floa
     cross = d[1:][same_log].T @ d[:-1][same_log]
     cov = cov + cross + cross.T
     return np.asarray(project_psd(0.5 * (cov + cov.T)))
-
-
-# --- files ------------------------------------------------------------------------------
-
-
-def _arrays_of(stats: CMStatistics) -> dict[str, np.ndarray]:
-    """Everything of an accumulator as named plain arrays."""
-    config, pool, log = stats._config, stats._pool, stats._log
-    model = config.model
-    out: dict[str, np.ndarray] = {
-        "format": np.array(FILE_FORMAT),
-        "version": np.array(FILE_VERSION),
-        "dt": np.array(np.nan if model.dt is None else model.dt),
-        "filter_gain": config.filter_gain,
-        "n_lags": np.array(config.n_lags),
-        "burn_in": np.array(config.burn_in),
-        "rank_rtol": np.array(config.rank_rtol),
-        "scale": np.array(np.nan if stats._scale is None else stats._scale),
-    }
-    out |= {name: getattr(model, name) for name in ("F", "H", "G", "B", "D")}
-    for symbol, part in (("Q", config.resolved.Q), ("R", config.resolved.R)):
-        out |= {
-            f"{symbol}_basis": part.basis,
-            f"{symbol}_offset": part.offset,
-            f"{symbol}_names": np.array(part.names, dtype=str),
-            f"{symbol}_kind": np.array(part.kind),
-        }
-    for name in _POOL_FIELDS:
-        out[f"pool_{name}"] = np.asarray(getattr(pool, name))
-    for name in _LOG_FIELDS:
-        out[f"log_{name}"] = np.asarray(getattr(log, name))
-    out |= {
-        "log_recursion_steps": np.array(log.recursion.steps),
-        "log_recursion_P": log.recursion.P,
-        "log_recursion_Y": log.recursion.Y,
-    }
-    return out
-
-
-_POOL_FIELDS = (
-    "batch_sums",
-    "batch_counts",
-    "batch_first",
-    "expected",
-    "gap_free_pairs",
-    "n_samples",
-    "n_dropped",
-    "n_logs",
-    "n_gapped",
-    "n_missing",
-    "dead",
-)
-_LOG_FIELDS = (
-    "x",
-    "burn_in",
-    "batch_length",
-    "tail_e",
-    "tail_w",
-    "batch_sums",
-    "batch_counts",
-    "expected",
-    "steps",
-    "gapped",
-    "n_missing",
-    "low",
-    "high",
-    "seen",
-)
-_INTEGERS = {
-    "n_samples",
-    "n_dropped",
-    "n_logs",
-    "n_gapped",
-    "n_missing",
-    "burn_in",
-    "batch_length",
-    "steps",
-}
-
-
-def _from_arrays(arrays: dict[str, np.ndarray], file: object) -> CMStatistics:
-    """The accumulator of :func:`_arrays_of` (the file's format and version checked)."""
-    where = _where(file)
-    if str(arrays.get("format", "")) != FILE_FORMAT:
-        raise FileFormatError(
-            f"{where} is not a CMStatistics file (no format entry {FILE_FORMAT!r}); write "
-            "one with CMStatistics.save."
-        )
-    version = int(arrays.get("version", -1))
-    if version != FILE_VERSION:
-        raise FileFormatError(
-            f"{where} holds CMStatistics of file version {version}, but this version of "
-            f"filterpy_noisecov reads version {FILE_VERSION}; save the statistics again with "
-            "the version that reads them, or accumulate them again."
-        )
-    try:
-        return _rebuilt(arrays)
-    except KeyError as missing:
-        raise FileFormatError(
-            f"{where} lacks the entry {missing} of a CMStatistics file."
-        ) from None
-
-
-def _where(file: object) -> str:
-    return repr(os.fspath(file)) if isinstance(file, (str, os.PathLike)) else "the file"
-
-
-def _rebuilt(a: dict[str, np.ndarray]) -> CMStatistics:
-    dt = float(a["dt"])
-    model = LinearModel(
-        a["F"],
-        a["H"],
-        G=a["G"],
-        B=a["B"] if a["B"].shape[-1] else None,
-        D=a["D"] if a["D"].shape[-1] else None,
-        dt=None if np.isnan(dt) else dt,
-    )
-    parts = [
-        CovarianceStructure(
-            readonly(np.array(a[f"{s}_basis"], dtype=np.float64)),
-            readonly(np.array(a[f"{s}_offset"], dtype=np.float64)),
-            tuple(str(name) for name in a[f"{s}_names"]),
-            str(a[f"{s}_kind"]),
-        )
-        for s in ("Q", "R")
-    ]
-    stats = CMStatistics(
-        model,
-        filter_gain=a["filter_gain"],
-        n_lags=int(a["n_lags"]),
-        burn_in=int(a["burn_in"]),
-        structure=NoiseStructure(Q=parts[0], R=parts[1]),
-        rank_rtol=float(a["rank_rtol"]),
-    )
-    scale = float(a["scale"])
-    stats._scale = None if np.isnan(scale) else scale
-    stats._pool = _Pool(**{name: _field(a[f"pool_{name}"], name) for name in _POOL_FIELDS})
-    log = {name: _field(a[f"log_{name}"], name) for name in _LOG_FIELDS}
-    recursion = RecursionState(
-        int(a["log_recursion_steps"]),
-        np.array(a["log_recursion_P"]),
-        np.array(a["log_recursion_Y"]),
-    )
-    stats._log = _OpenLog(recursion=recursion, **log)
-    return stats
-
-
-def _field(value: np.ndarray, name: str) -> Any:
-    if name in _INTEGERS:
-        return int(value)
-    if name == "gapped":
-        return bool(value)
-    return np.array(value)
