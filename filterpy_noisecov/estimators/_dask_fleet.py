@@ -10,8 +10,7 @@ in several chunks with a missing entry is streamed in order afterwards.
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,10 +20,8 @@ from .._linalg import FloatArray
 from .._model import LinearModel
 from .._result import CMEstimate
 from .._validation import as_time_series, root_mean_square
-from .._warnings import warn
-from ..exceptions import DataError, DimensionError, ModelError, ShortLogWarning
+from ..exceptions import DataError, DimensionError, ModelError
 from ._cm_checks import check_start
-from ._cm_gaps import _reissue_summary
 from ._dask_cm import (
     HEAD_ROWS,
     _aligned_inputs,
@@ -38,8 +35,8 @@ from ._dask_cm import (
     _tree,
     is_dask_array,
 )
-from ._fleet import BURN_IN_WARN
-from ._memo import default_lags, gain_facts
+from ._fleet import burn_ins, pooled_estimate
+from ._memo import default_lags
 from ._registry import Data
 from ._statistics import CMStatistics, _Config, _Pool
 from ._time_split import batch_length_for
@@ -211,17 +208,7 @@ class DaskPass:
             pooled = pooled.merge(more)
         burn_record = self.fixed_burn if self.fixed_burn is not None else _burn_record(burns)
         recorded = self.recorded | {"gain": source, "burn_in": burn_record}
-        est = pooled._solve(o.constraint, recorded["rank_rtol"], recorded)
-        if not per_log:
-            return est
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            each = tuple(
-                part._solve(o.constraint, recorded["rank_rtol"], recorded | {"burn_in": burn})
-                for part, burn in zip(stats, burns, strict=True)
-            )
-        _reissue_summary(caught, len(stats))
-        return replace(est, per_log=each)
+        return pooled_estimate(pooled, stats if per_log else [], burns, o.constraint, recorded)
 
     def _parts(self, config: _Config, burns: list[int], per_log: bool) -> list[Part]:
         """Every log's statistics (per_log), or the pooled ones, from one task graph."""
@@ -316,23 +303,8 @@ class DaskPass:
         return each if per_log else [_pooled_task(config, *each)]
 
     def _burn_ins(self, gain: FloatArray) -> list[int]:
-        """Each log's burn-in: the given one, or in-memory CM's default for its length."""
         lengths = [int(z.shape[0]) for z in self.fleet.logs]
-        if self.fixed_burn is not None:
-            return [self.fixed_burn] * len(lengths)
-        facts = gain_facts(self.model, gain)
-        burns = [facts.burn_in(n) for n in lengths]
-        left = [facts.transient_left(b) for b in burns]
-        short = [i for i, share in enumerate(left) if share > BURN_IN_WARN]
-        if short:
-            warn(
-                f"{len(short)} of {len(burns)} logs are short for this filter's start-up (log "
-                f"{short[0]} first): the default burn-in (10 % of each log) leaves up to "
-                f"{100 * max(left):.0f} % of the initial error; the estimate may be biased by "
-                "x0: give x0 near each log's first state, a faster filter gain, or burn_in=...",
-                ShortLogWarning,
-            )
-        return burns
+        return burn_ins(self.model, gain, lengths, self.fixed_burn)
 
 
 def _block(u: Any) -> Any:

@@ -31,7 +31,7 @@ from ._memo import default_lags, gain_facts
 from ._registry import Data
 from ._statistics import CMStatistics
 
-__all__ = ["Fleet", "FleetPass", "fleet_error", "is_fleet"]
+__all__ = ["Fleet", "FleetPass", "burn_ins", "fleet_error", "is_fleet", "pooled_estimate"]
 
 #: A default burn-in that leaves more than this share of the start-up transient warns.
 BURN_IN_WARN = 0.1
@@ -203,34 +203,53 @@ class FleetPass:
         pooled = reduce(CMStatistics.merge, parts) if parts else template
         burn_record = self.fixed_burn if self.fixed_burn is not None else tuple(burns)
         recorded = self.recorded | {"gain": source, "burn_in": burn_record}
-        est = pooled._solve(o.constraint, recorded["rank_rtol"], recorded)
-        if not parts:
-            return est
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            each = tuple(
-                part._solve(o.constraint, recorded["rank_rtol"], recorded | {"burn_in": burn})
-                for part, burn in zip(parts, burns, strict=True)
-            )
-        _reissue_summary(caught, len(parts))
-        return replace(est, per_log=each)
+        return pooled_estimate(pooled, parts, burns, o.constraint, recorded)
 
     def _burn_ins(self, gain: FloatArray) -> list[int]:
-        """Each log's burn-in: the given one, or the in-memory default of its length (with
-        one warning for the logs too short for the filter's start-up)."""
-        if self.fixed_burn is not None:
-            return [self.fixed_burn] * len(self.fleet.logs)
-        facts = gain_facts(self.model, gain)
-        burns = [facts.burn_in(z.shape[0]) for z in self.fleet.logs]
-        left = [facts.transient_left(b) for b in burns]
-        short = [i for i, share in enumerate(left) if share > BURN_IN_WARN]
-        if short:
-            worst = max(left)
-            warn(
-                f"{len(short)} of {len(burns)} logs are short for this filter's start-up (log "
-                f"{short[0]} first): the default burn-in (10 % of each log) leaves up to "
-                f"{100 * worst:.0f} % of the initial error; the estimate may be biased by x0: "
-                "give x0 near each log's first state, a faster filter gain, or burn_in=...",
-                ShortLogWarning,
-            )
-        return burns
+        lengths = [z.shape[0] for z in self.fleet.logs]
+        return burn_ins(self.model, gain, lengths, self.fixed_burn)
+
+
+def pooled_estimate(
+    pooled: CMStatistics,
+    parts: Sequence[CMStatistics],
+    burns: Sequence[int],
+    constraint: Any,
+    recorded: dict[str, Any],
+) -> CMEstimate:
+    """The pooled statistics solved, with each log's own estimate when ``parts`` holds
+    them (its warnings summarised once per kind)."""
+    est = pooled._solve(constraint, recorded["rank_rtol"], recorded)
+    if not parts:
+        return est
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        each = tuple(
+            part._solve(constraint, recorded["rank_rtol"], recorded | {"burn_in": burn})
+            for part, burn in zip(parts, burns, strict=True)
+        )
+    _reissue_summary(caught, len(parts))
+    return replace(est, per_log=each)
+
+
+def burn_ins(
+    model: LinearModel, gain: FloatArray, lengths: Sequence[int], fixed: int | None
+) -> list[int]:
+    """Each log's burn-in: the given one, or the in-memory default of its length (with
+    one warning for the logs too short for the filter's start-up)."""
+    if fixed is not None:
+        return [fixed] * len(lengths)
+    facts = gain_facts(model, gain)
+    burns = [facts.burn_in(int(n)) for n in lengths]
+    left = [facts.transient_left(b) for b in burns]
+    short = [i for i, share in enumerate(left) if share > BURN_IN_WARN]
+    if short:
+        worst = max(left)
+        warn(
+            f"{len(short)} of {len(burns)} logs are short for this filter's start-up (log "
+            f"{short[0]} first): the default burn-in (10 % of each log) leaves up to "
+            f"{100 * worst:.0f} % of the initial error; the estimate may be biased by x0: "
+            "give x0 near each log's first state, a faster filter gain, or burn_in=...",
+            ShortLogWarning,
+        )
+    return burns
