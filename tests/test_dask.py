@@ -168,14 +168,22 @@ def test_local_cluster_with_two_workers_equals_in_memory():
     distributed = pytest.importorskip("distributed")
     z = _log(5000, 11)
     want = estimate_cm(MODEL, z, **GUESS)
+    logs = [_log(int(n), 40 + i) for i, n in enumerate(np.linspace(300, 1500, 30))]
+    want_fleet = estimate(MODEL, logs, **GUESS, per_log=True)
     with (
         distributed.LocalCluster(
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
         ) as cluster,
-        distributed.Client(cluster),
+        distributed.Client(cluster) as client,
     ):
         got = estimate(MODEL, da.from_array(z, chunks=(800, 2)), **GUESS)
+        held = client.persist([da.from_array(log, chunks=log.shape) for log in logs])
+        distributed.wait(held)  # logs on both workers: grouped where they sit
+        got_fleet = estimate(MODEL, held, **GUESS, per_log=True)
     _same_estimate(got, want)
+    _same_estimate(got_fleet, want_fleet)
+    for g, w in zip(got_fleet.per_log, want_fleet.per_log, strict=True):
+        _same_estimate(g, w)
 
 
 def test_processes_scheduler_equals_in_memory():
@@ -211,6 +219,15 @@ def test_bad_dask_input_is_refused_with_the_fix():
         estimate(MODEL, da.from_array(bad, chunks=(1000, 2)), **GUESS)
     with pytest.raises(DataError, match="x0 puts the first innovation"):
         estimate(MODEL, da.from_array(z, chunks=(1000, 2)), **GUESS, x0=[1e12, 0.0])
+
+
+def test_a_dead_sensor_is_named_by_its_log():
+    logs = [_log(800, 50), _log(900, 51), _log(700, 52)]
+    logs[1][:, 1] = 3.0
+    with pytest.raises(DataError, match=r"output 1 of measurements\[1\] is constant \(3\)"):
+        estimate(MODEL, [da.from_array(z, chunks=z.shape) for z in logs], **GUESS)
+    with pytest.raises(DataError, match=r"output 1 of measurements\[1\] is constant"):
+        estimate(MODEL, [da.from_array(z, chunks=(300, 2)) for z in logs], **GUESS)
 
 
 @pytest.mark.parametrize("method", ["mle", "threeom"])

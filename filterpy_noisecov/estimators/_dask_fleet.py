@@ -38,8 +38,8 @@ from ._dask_cm import (
 from ._fleet import burn_ins, pooled_estimate
 from ._memo import default_lags
 from ._registry import Data
-from ._statistics import CMStatistics, _Config, _Pool
-from ._time_split import batch_length_for
+from ._statistics import CMStatistics, _Config, _OpenLog, _Pool
+from ._time_split import Segment, batch_length_for
 
 __all__ = ["GROUP_SAMPLES", "DaskFleet", "DaskPass"]
 
@@ -57,6 +57,7 @@ class DaskFleet:
     inputs: tuple[Any, ...]
     starts: tuple[FloatArray, ...]
     single: bool
+    holders: tuple[str | None, ...]  # the worker holding each single-chunk log, if known
 
     @classmethod
     def of(cls, model: LinearModel, data: Data) -> DaskFleet:
@@ -77,7 +78,8 @@ class DaskFleet:
             _aligned_inputs(model, u, z, name) for u, z, name in zip(us, logs, names, strict=True)
         ]
         starts = [as_initial_state(model, x0, ()) for x0 in x0s]
-        return cls(tuple(logs), tuple(inputs), tuple(starts), single)
+        holders = _holders(entries)
+        return cls(tuple(logs), tuple(inputs), tuple(starts), single, holders)
 
     @property
     def shortest(self) -> int:
@@ -91,6 +93,30 @@ class DaskFleet:
 
     def reporting_share(self) -> FloatArray:  # pragma: no cover - any_missing is False
         raise NotImplementedError
+
+
+def _holders(entries: list[Any]) -> tuple[str | None, ...]:
+    """The ``distributed`` worker holding each single-chunk log already in memory there
+    (None: not persisted, several chunks, or no client): tasks then group the logs that
+    sit together, so that grouping moves no data between workers."""
+    none: tuple[str | None, ...] = (None,) * len(entries)
+    try:
+        client = _module("distributed").default_client()
+    except (ImportError, ValueError):
+        return none
+    keys = [_single_key(z) for z in entries]
+    try:
+        who = client.who_has([z for z, k in zip(entries, keys, strict=True) if k is not None])
+    except Exception:  # a client that cannot answer only loses the locality
+        return none
+    return tuple((sorted(who.get(k) or [None])[0] if k is not None else None) for k in keys)
+
+
+def _single_key(z: Any) -> Any:
+    """The one key of a dask array in a single chunk (None otherwise or for NumPy)."""
+    if not is_dask_array(z) or z.npartitions != 1:
+        return None
+    return z.__dask_keys__()[0][0] if z.ndim == 2 else z.__dask_keys__()[0]
 
 
 def _names(n: int, single: bool) -> list[str]:
@@ -138,9 +164,23 @@ def _group_task(
             stats.update(values, known)
         except DataError as exc:
             raise DataError(f"{name}: {exc}") from None
+        refuse_dead_output(stats._log, name)
         if per_log:
             out.append(_closed_part(stats))
     return out if per_log else [_closed_part(stats)]
+
+
+def refuse_dead_output(log: _OpenLog, name: str) -> None:
+    """A log with an output that never changed is refused where it is read, by its name
+    (the pooled statistics of a task graph do not keep the logs' order)."""
+    constant = np.flatnonzero((log.low == log.high) & (log.seen >= 2))
+    if constant.size:
+        j = int(constant[0])
+        raise DataError(
+            f"output {j} of {name} is constant ({log.low[j]:g}) over its observed samples: a "
+            "dead or saturated sensor carries no noise to estimate; leave that log out, or "
+            "drop that output (its row of H)."
+        )
 
 
 def _closed_part(stats: CMStatistics) -> Part:
@@ -234,14 +274,18 @@ class DaskPass:
                 order.append(list(group))
                 group.clear()
 
-        size = 0
-        for i, z in enumerate(fleet.logs):
-            if len(z.chunks[0]) == 1:
+        single = [i for i, z in enumerate(fleet.logs) if len(z.chunks[0]) == 1]
+        for holder in dict.fromkeys(fleet.holders[i] for i in single):  # where data sit
+            size = 0
+            for i in (i for i in single if fleet.holders[i] == holder):
                 group.append(i)
-                size += z.shape[0]
+                size += fleet.logs[i].shape[0]
                 if size >= GROUP_SAMPLES:
                     close_group()
                     size = 0
+            close_group()
+        for i, z in enumerate(fleet.logs):
+            if len(z.chunks[0]) == 1:
                 continue
             scale = dask.delayed(_scale_task, pure=True)(z[:HEAD_ROWS], f"{names[i]}[:{HEAD_ROWS}]")
             length = batch_length_for(config, z.shape[0], burns[i])
@@ -249,9 +293,8 @@ class DaskPass:
                 config, config_d, z, fleet.inputs[i], fleet.starts[i], 0, burns[i], length,
                 scale, names[i], check_start_of_log=True,
             )  # fmt: skip
-            delayed.append(dask.delayed(_listed_part, pure=True)(config_d, seg, scale))
+            delayed.append(dask.delayed(_listed_part, pure=True)(config_d, seg, scale, names[i]))
             order.append([i])
-        close_group()
         if per_log:
             computed = dask.compute(*delayed)
             parts: list[Part] = [None] * len(fleet.logs)
@@ -311,7 +354,9 @@ def _block(u: Any) -> Any:
     return None if u is None else u.to_delayed(optimize_graph=False).ravel()[0]
 
 
-def _listed_part(config: _Config, seg: Any, scale: float) -> list[Part]:
+def _listed_part(config: _Config, seg: Segment | None, scale: float, name: str) -> list[Part]:
+    if seg is not None:
+        refuse_dead_output(seg.log, name)
     return [_closed_task(config, seg, scale)]
 
 
