@@ -7,7 +7,9 @@
 * **Out of core**: one log of ``N`` samples, ``p = 2``, ``n = 4`` (``--full``: 2e8, 3.2 GB;
   default 2e7) written to ``.npy`` and Zarr, then estimated by ``noisecov estimate``'s
   streaming reader (``streamed_cm``) and by ``estimate`` on ``dask.array`` views, with the
-  heap peak (tracemalloc), the anonymous resident memory at three points of the stream,
+  heap peak (tracemalloc), the anonymous resident memory at three points of the stream
+  (before and after for dask; ``dask_log`` reads the ``.npy`` per chunk: Dask's own
+  ``from_array`` of a ``numpy.memmap`` copies the whole file into memory),
   and the throughput against the in-memory kernel on an in-memory log of 2e7 samples,
   measured in the same process. The file sits in the page cache right after writing it
   (24 GiB of RAM): the figures are for cached reads, not for a cold disk.
@@ -24,6 +26,7 @@ import shutil
 import tempfile
 import time
 import tracemalloc
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +36,7 @@ from filterpy_noisecov import (
     CMStatistics,
     LinearModel,
     NoiseStructure,
+    dask_log,
     estimate,
     estimate_cm,
     simulate,
@@ -120,7 +124,6 @@ def _write_log(path: Path, model: LinearModel, Q: np.ndarray, R: np.ndarray, n: 
 
 
 def out_of_core(n_samples: int) -> dict[str, Any]:
-    import dask.array as da
     import zarr
 
     model, Q, R, L = _model()
@@ -154,25 +157,23 @@ def out_of_core(n_samples: int) -> dict[str, Any]:
         tracemalloc.stop()
         rows["npy streamed"] = _row(seconds, n_samples, in_memory, peak, anon)
         rows["estimate vs truth (SE)"] = _z_scores(est, Q, R)
+        timed = partial(_timed_estimate, model, L=L, n=n_samples, base=in_memory)
+        rows["npy on dask (threads)"] = timed(dask_log(path))
         mapped = np.load(path, mmap_mode="r")
-        dz = da.from_array(mapped, chunks=(2**20, 2))
-        rows["npy on dask (threads)"] = _timed_estimate(model, dz, L, n_samples, in_memory)
         store = folder / "log.zarr"
         t0 = time.perf_counter()
         target = zarr.open(str(store), mode="w", shape=mapped.shape, chunks=(2**20, 2), dtype="f8")
         for a in range(0, n_samples, 2**22):
             target[a : a + 2**22] = mapped[a : a + 2**22]
         rows["write .zarr (s)"] = time.perf_counter() - t0
-        del mapped, dz
-        rows["zarr on dask (threads)"] = _timed_estimate(
-            model, da.from_zarr(str(store)), L, n_samples, in_memory
-        )
+        del mapped
+        rows["zarr on dask (threads)"] = timed(dask_log(store))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     return rows
 
 
-def _timed_estimate(model: LinearModel, dz: Any, L: np.ndarray, n: int, base: float) -> Any:
+def _timed_estimate(model: LinearModel, dz: Any, *, L: np.ndarray, n: int, base: float) -> Any:
     before = _anon_mib()
     t0 = time.perf_counter()
     estimate(model, dz, filter_gain=L, structure=STRUCTURE)

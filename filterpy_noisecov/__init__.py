@@ -23,6 +23,7 @@ from ._result import (
     Trajectory,
 )
 from ._simulate import simulate
+from ._stream_files import dask_log
 from ._tuning import TuningReport
 from .adapters.control import StateSpaceEstimate, estimate_statespace
 from .adapters.filterpy import Tuned, apply_tuning, tune, tune_from_innovations
@@ -60,6 +61,7 @@ __all__ = [
     "apply_tuning",
     "cm_parameter_covariance",
     "cramer_rao_bound",
+    "dask_log",
     "default_burn_in",
     "default_n_lags",
     "estimate",

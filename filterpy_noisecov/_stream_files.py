@@ -7,6 +7,7 @@ log's length, and the estimate equals in-memory CM with the same gain, lags and 
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -22,7 +23,7 @@ from .estimators._design import default_burn_in
 from .estimators._statistics import CMStatistics
 from .exceptions import DataError, DimensionError, FileFormatError, ModelError
 
-__all__ = ["DEFAULT_CHUNK_ROWS", "StreamedLog", "open_streamed_log", "streamed_cm"]
+__all__ = ["DEFAULT_CHUNK_ROWS", "StreamedLog", "dask_log", "open_streamed_log", "streamed_cm"]
 
 #: Rows read per chunk (2^18: 4 MiB per output column as float64).
 DEFAULT_CHUNK_ROWS = 2**18
@@ -164,3 +165,67 @@ def streamed_cm(
     chunks = -(-log.n_samples // chunk_rows)
     note = f"streamed from {log.path.name} in {chunks} chunk(s) of {chunk_rows} rows"
     return replace(est, notes=(*est.notes, note))
+
+
+class _MappedRows:
+    """Rows of an ``.npy`` file, read on indexing (an array-like dask slices lazily:
+    ``dask.array.from_array`` of a ``numpy.memmap`` itself copies the whole file into
+    memory in current Dask)."""
+
+    def __init__(self, path: Path) -> None:
+        mapped = np.load(path, mmap_mode="r", allow_pickle=False)
+        self.path, self.shape, self.dtype, self.ndim = path, mapped.shape, mapped.dtype, mapped.ndim
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        return np.array(np.load(self.path, mmap_mode="r", allow_pickle=False)[index])
+
+
+def dask_log(path: str | Path, *, chunk_rows: int = 2**20) -> Any:
+    """A ``dask.array`` of a log on disk, read a chunk of rows at a time.
+
+    For logs larger than memory: give the result to :func:`~filterpy_noisecov.estimate`
+    (CM runs on it in parallel, out of core) or to :meth:`CMStatistics.update`.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.npy`` (memory-mapped; its header checked as ``noisecov estimate`` checks it)
+        or a Zarr array (``.zarr``; a group's ``z``), time-first.
+    chunk_rows : int, default 2**20
+        Samples per chunk of an ``.npy`` file (a Zarr array keeps its own chunks along
+        time).
+
+    Returns
+    -------
+    dask.array.Array
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, os
+    >>> from filterpy_noisecov import LinearModel, dask_log, estimate, simulate
+    >>> model = LinearModel([[0.9]], [[1.0]])
+    >>> path = os.path.join(tempfile.mkdtemp(), "log.npy")
+    >>> np.save(path, simulate(model, 0.5, 1.0, 30_000, rng=2))
+    >>> z = dask_log(path, chunk_rows=8192)
+    >>> z.numblocks
+    (4, 1)
+    >>> round(float(estimate(model, z, filter_gain=[[0.2]]).Q[0, 0]), 1)
+    0.5
+    """
+    from ._validation import check_count
+
+    da: Any = importlib.import_module("dask.array")
+
+    rows = check_count(chunk_rows, "chunk_rows")
+    p = Path(path)
+    if not p.exists():
+        raise FileFormatError(f"the data file {p} does not exist.")
+    if p.suffix.lower() == ".npy":
+        _npy_map(p)  # header, dtype and order checked before any data are read
+        mapped = _MappedRows(p)
+        chunks = (rows, *mapped.shape[1:])
+        return da.from_array(
+            mapped, chunks=chunks, asarray=False, meta=np.empty((0,) * mapped.ndim)
+        )
+    z, _ = _zarr_arrays(p)
+    return da.from_zarr(z)

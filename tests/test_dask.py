@@ -9,14 +9,22 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
+import tracemalloc
 
 import numpy as np
 import pytest
 
-from filterpy_noisecov import CMStatistics, LinearModel, estimate, estimate_cm, simulate
+from filterpy_noisecov import (
+    CMStatistics,
+    LinearModel,
+    dask_log,
+    estimate,
+    estimate_cm,
+    simulate,
+)
 from filterpy_noisecov.estimators._statistics import _Config
 from filterpy_noisecov.estimators._time_split import boundary_states, zero_start_end
-from filterpy_noisecov.exceptions import DataError, DimensionError, ModelError
+from filterpy_noisecov.exceptions import DataError, DimensionError, FileFormatError, ModelError
 
 da = pytest.importorskip("dask.array")
 dask = pytest.importorskip("dask")
@@ -198,12 +206,32 @@ def test_npy_memory_map_and_zarr_out_of_core(tmp_path):
     z = _log(5000, 13)
     want = estimate_cm(MODEL, z, **GUESS)
     np.save(tmp_path / "log.npy", z)
-    mapped = np.load(tmp_path / "log.npy", mmap_mode="r")
-    _same_estimate(estimate(MODEL, da.from_array(mapped, chunks=(1024, 2)), **GUESS), want)
+    lazy = dask_log(tmp_path / "log.npy", chunk_rows=1024)
+    assert lazy.numblocks == (5, 1)
+    _same_estimate(estimate(MODEL, lazy, **GUESS), want)
     zarr = pytest.importorskip("zarr")
     store = zarr.open(str(tmp_path / "log.zarr"), mode="w", shape=z.shape, chunks=(777, 2))
     store[:] = z
-    _same_estimate(estimate(MODEL, da.from_zarr(str(tmp_path / "log.zarr")), **GUESS), want)
+    _same_estimate(estimate(MODEL, dask_log(tmp_path / "log.zarr"), **GUESS), want)
+    with pytest.raises(FileFormatError, match="does not exist"):
+        dask_log(tmp_path / "missing.npy")
+
+
+def test_dask_log_of_a_large_npy_holds_no_copy(tmp_path):
+    n = 1_000_000  # 16 MB on disk
+    np.save(tmp_path / "big.npy", _log(n, 18))
+    tracemalloc.start()
+    try:
+        lazy = dask_log(tmp_path / "big.npy", chunk_rows=2**16)
+        built = tracemalloc.get_traced_memory()[0]
+        with dask.config.set(scheduler="synchronous"):
+            est = estimate(MODEL, lazy, **GUESS)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert built < 2**20, built  # no copy of the 16 MB log when the graph is built
+    assert peak < 8 * 2**20, peak  # a few 1 MiB chunks at a time
+    assert est.n_samples == n
 
 
 def test_bad_dask_input_is_refused_with_the_fix():
