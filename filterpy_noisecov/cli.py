@@ -100,24 +100,29 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument(
         "--r-structure", default="full", choices=("full", "diagonal"), help="R structure"
     )
+    _add_stream_flags(est)
+    _add_option_flags(est)
     est.add_argument(
+        "--json", metavar="FILE", help="write the result as JSON to FILE ('-' = stdout)"
+    )
+    return parser
+
+
+def _add_stream_flags(parser: argparse.ArgumentParser) -> None:
+    """``--stream`` and ``--chunk-rows``: logs larger than memory."""
+    parser.add_argument(
         "--stream",
         action="store_true",
         help="read an .npy file in chunks (memory-mapped) instead of whole: for logs larger "
         "than memory (CM, one pass with the model file's filter_gain or the gain of Q0, R0); "
         "a .zarr store always streams, and so does an .npy file over 2 GiB",
     )
-    est.add_argument(
+    parser.add_argument(
         "--chunk-rows",
         type=_positive_int,
         default=None,
         help="rows per chunk when streaming (262144)",
     )
-    _add_option_flags(est)
-    est.add_argument(
-        "--json", metavar="FILE", help="write the result as JSON to FILE ('-' = stdout)"
-    )
-    return parser
 
 
 def _add_option_flags(parser: argparse.ArgumentParser) -> None:
