@@ -19,6 +19,7 @@ from ._files import _check_dtype, _read_npy_header
 from ._linalg import FloatArray
 from ._model import LinearModel, NoiseStructure
 from ._result import CMEstimate
+from ._validation import check_count
 from .estimators._design import default_burn_in
 from .estimators._statistics import CMStatistics
 from .exceptions import DataError, DimensionError, FileFormatError, ModelError
@@ -104,7 +105,7 @@ def _npy_map(p: Path) -> Any:
 
 def _zarr_arrays(p: Path) -> tuple[Any, Any]:
     try:
-        import zarr
+        import zarr  # an optional extra
     except ImportError:
         raise ModelError(
             f"reading {p} needs zarr: pip install 'filterpy_noisecov[dask]'."
@@ -212,8 +213,6 @@ def dask_log(path: str | Path, *, chunk_rows: int = 2**20) -> Any:
     >>> round(float(estimate(model, z, filter_gain=[[0.2]]).Q[0, 0]), 1)
     0.5
     """
-    from ._validation import check_count
-
     da: Any = importlib.import_module("dask.array")
 
     rows = check_count(chunk_rows, "chunk_rows")

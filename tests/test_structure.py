@@ -264,6 +264,7 @@ LAYERS = [
     {"_tuning", "_estimate"},
     {"adapters"},
     {"_files", "_demo", "testing"},
+    {"_stream_files"},
     {"cli", "__init__", "__main__"},
 ]
 
@@ -299,6 +300,10 @@ LAZY_IMPORTERS = {"cli", "adapters.control", "testing.strategies"}
 THIRD_PARTY_MODELS = {"adapters.filterpy", "adapters.control", "testing.strategies"}
 
 
+#: Third-party modules imported where they are used: optional extras, or slow to import.
+OPTIONAL_IMPORTS = ("matplotlib", "threadpoolctl", "zarr")
+
+
 def test_no_function_level_import_dodges_a_cycle():
     problems = []
     for path, tree in _modules():
@@ -310,7 +315,7 @@ def test_no_function_level_import_dodges_a_cycle():
                 for inner in ast.walk(node):
                     if isinstance(inner, (ast.Import, ast.ImportFrom)):
                         module = getattr(inner, "module", None) or inner.names[0].name
-                        if module.split(".")[0] not in ("matplotlib", "threadpoolctl"):
+                        if module.split(".")[0] not in OPTIONAL_IMPORTS:
                             problems.append(f"{name}:{inner.lineno} imports {module}")
     assert not problems, problems
 

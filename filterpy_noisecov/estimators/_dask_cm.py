@@ -23,10 +23,11 @@ import importlib
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .._innovations import ObservedPattern
 from .._linalg import FloatArray
 from .._model import LinearModel
 from .._result import CMEstimate
@@ -35,7 +36,10 @@ from ..exceptions import DataError, DimensionError, ModelError
 from ._cm_checks import check_start
 from ._cm_gaps import _stacked, observed_rms
 from ._registry import Data
-from ._statistics import CMStatistics, _Config, _OpenLog, _Pool
+from ._statistics_parts import _Config, _OpenLog, _pairs_merged, _Pool
+
+if TYPE_CHECKING:  # the accumulator imports this module to take dask arrays
+    from ._statistics import CMStatistics
 from ._time_split import (
     Segment,
     batch_length_for,
@@ -242,8 +246,6 @@ def _head_scale(head: FloatArray) -> float | None:
     observed = ~np.isnan(head)
     if not observed.any():
         return None
-    from .._innovations import ObservedPattern
-
     pattern = ObservedPattern(observed, np.where(observed, head, 0.0))
     return data_scale(pattern.filled, observed_rms(pattern))
 
@@ -307,8 +309,6 @@ def stream_dask(stats: CMStatistics, measurements: Any, inputs: Any = None) -> N
 
 def _coarsened_to(log: _OpenLog, length: int) -> _OpenLog:
     """The open log with its batches merged up to ``length`` (a power-of-two multiple)."""
-    from ._statistics import _pairs_merged
-
     out = replace(log)
     while out.batch_length < length:
         out.batch_sums = _pairs_merged(out.batch_sums)

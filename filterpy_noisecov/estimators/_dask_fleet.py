@@ -38,7 +38,8 @@ from ._dask_cm import (
 from ._fleet import burn_ins, pooled_estimate
 from ._memo import default_lags
 from ._registry import Data
-from ._statistics import CMStatistics, _Config, _OpenLog, _Pool
+from ._statistics import CMStatistics
+from ._statistics_parts import _Config, _OpenLog, _Pool
 from ._time_split import Segment, batch_length_for
 
 __all__ = ["GROUP_SAMPLES", "DaskFleet", "DaskPass"]
@@ -370,7 +371,8 @@ def _burn_record(burns: list[int]) -> int | tuple[int, ...]:
 
 
 def _as_statistics(template: CMStatistics, part: Part) -> CMStatistics:
-    assert part is not None
+    if part is None:  # _parts streams every log with gaps again before this
+        raise ValueError("a log's statistics are missing")
     stats = template._empty_like()
     stats._scale, stats._pool = part
     return stats

@@ -8,7 +8,7 @@ open log, its time-varying recursion included) as arrays that ``np.load`` reads 
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,7 +16,10 @@ from .._model import CovarianceStructure, LinearModel, NoiseStructure
 from .._validation import readonly
 from ..exceptions import FileFormatError
 from ._design_tv import RecursionState
-from ._statistics import FILE_FORMAT, FILE_VERSION, CMStatistics, _OpenLog, _Pool
+from ._statistics_parts import FILE_FORMAT, FILE_VERSION, _OpenLog, _Pool
+
+if TYPE_CHECKING:  # the accumulator imports this module for save and load
+    from ._statistics import CMStatistics
 
 __all__ = ["arrays_of", "from_arrays", "where"]
 
@@ -96,7 +99,9 @@ _INTEGERS = {
 }
 
 
-def from_arrays(arrays: dict[str, np.ndarray], file: object) -> CMStatistics:
+def from_arrays(
+    cls: type[CMStatistics], arrays: dict[str, np.ndarray], file: object
+) -> CMStatistics:
     """The accumulator of :func:`arrays_of` (the file's format and version checked)."""
     place = where(file)
     if str(arrays.get("format", "")) != FILE_FORMAT:
@@ -112,7 +117,7 @@ def from_arrays(arrays: dict[str, np.ndarray], file: object) -> CMStatistics:
             "the version that reads them, or accumulate them again."
         )
     try:
-        return _rebuilt(arrays)
+        return _rebuilt(cls, arrays)
     except KeyError as missing:
         raise FileFormatError(
             f"{place} lacks the entry {missing} of a CMStatistics file."
@@ -124,7 +129,7 @@ def where(file: object) -> str:
     return repr(os.fspath(file)) if isinstance(file, (str, os.PathLike)) else "the file"
 
 
-def _rebuilt(a: dict[str, np.ndarray]) -> CMStatistics:
+def _rebuilt(cls: type[CMStatistics], a: dict[str, np.ndarray]) -> CMStatistics:
     dt = float(a["dt"])
     model = LinearModel(
         a["F"],
@@ -143,7 +148,7 @@ def _rebuilt(a: dict[str, np.ndarray]) -> CMStatistics:
         )
         for s in ("Q", "R")
     ]
-    stats = CMStatistics(
+    stats = cls(
         model,
         filter_gain=a["filter_gain"],
         n_lags=int(a["n_lags"]),

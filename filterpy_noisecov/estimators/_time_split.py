@@ -33,7 +33,7 @@ from .._linalg import FloatArray
 from .._validation import as_time_series
 from ..exceptions import DataError
 from ._memo import gain_facts
-from ._statistics import (
+from ._statistics_parts import (
     MAX_STORED_BATCHES,
     _batch_products,
     _batch_rows,
