@@ -1,0 +1,275 @@
+"""Vectorised UKF and EKF passes: many ``(Q, R)`` at once, the user's functions called on batches.
+
+The opt-in fast path of nonlinear tuning (``vectorized=True``). The filter runs
+for ``m`` parameter sets side by side; at each step the user's functions are
+called **once** with every state of the batch stacked, so they must accept an
+``(M, n)`` array of states:
+
+* UKF: ``fx(X, dt, **fx_args) -> (M, n)`` and ``hx(X, **hx_args) -> (M, p)``,
+  ``M = m (2n + 1)`` (every sigma point of every parameter set);
+* EKF: ``Hx(X) -> (M, p)``, ``HJacobian(X) -> (M, p, n)`` with ``M = m``, and the
+  filter's own linear predict ``x = F x + B u``.
+
+The arithmetic is filterpy's (``MerweScaledSigmaPoints`` sigma points from the
+Cholesky factor of ``(lambda + n) P``, weights ``Wm``, ``Wc``, the unscented
+transform, ``P - K S K^T`` for the UKF and the Joseph form for the EKF), so a pass
+equals filterpy's own filter to round-off. There is no loop over sigma points or
+parameter sets; the loop over time steps is inherent to a filter.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .._linalg import FloatArray
+from ..exceptions import DimensionError
+from ._nonlinear_pass import Linearisation, ObservedSteps, PassOutput, log_likelihood
+
+__all__ = ["BatchEKF", "BatchUKF"]
+
+
+def _checked(value: Any, shape: tuple[int, ...], name: str, call: str) -> FloatArray:
+    """A batch function's result as float, or a DimensionError naming the function."""
+    out = np.asarray(value, dtype=np.float64)
+    if out.shape != shape:
+        if out.size == int(np.prod(shape)):
+            return out.reshape(shape)
+        raise DimensionError(
+            f"with vectorized=True, {name} is called on a batch ({call}) and must return shape "
+            f"{shape}, but it returned shape {out.shape}; write it for a stack of states "
+            "(index the last axis, e.g. X[..., 0]) or tune with vectorized=False."
+        )
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class BatchUKF:
+    """filterpy's UKF with Merwe sigma points, run for a batch of ``(Q, R)``."""
+
+    fx: Callable[..., Any]
+    hx: Callable[..., Any]
+    dt: float
+    Wm: FloatArray
+    Wc: FloatArray
+    lambda_plus_n: float
+    fx_args: dict[str, Any] = field(default_factory=dict)
+    hx_args: dict[str, Any] = field(default_factory=dict)
+
+    def _sigmas(self, x: FloatArray, P: FloatArray, out: FloatArray) -> FloatArray:
+        """``(m, 2n + 1, n)`` sigma points ``x``, ``x + U_k``, ``x - U_k`` (``U^T U = c P``)
+        written into ``out``."""
+        n = x.shape[1]
+        U = np.swapaxes(np.linalg.cholesky(self.lambda_plus_n * P), 1, 2)
+        out[:, 0] = x
+        np.add(x[:, None, :], U, out=out[:, 1 : n + 1])
+        np.subtract(x[:, None, :], U, out=out[:, n + 1 :])
+        return out
+
+    def _safe_sigmas(
+        self, x: FloatArray, P: FloatArray, out: FloatArray, broken: np.ndarray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Sigma points where some ``P`` is not positive definite: those sets are marked
+        broken (their likelihood is ``-inf``) and carried on with ``x = 0``, ``P = I``."""
+        try:
+            return self._sigmas(x, P, out), x, P
+        except np.linalg.LinAlgError:
+            pass
+        bad = ~np.all(np.isfinite(P), axis=(1, 2)) | ~np.all(np.isfinite(x), axis=1)
+        good = ~bad
+        if np.any(good):
+            bad[good] = np.linalg.eigvalsh(P[good])[:, 0] <= 0
+        broken |= bad
+        P = np.where(bad[:, None, None], np.eye(P.shape[1]), P)
+        x = np.where(bad[:, None], 0.0, x)
+        return self._sigmas(x, P, out), x, P
+
+    def run(
+        self,
+        z: FloatArray,
+        steps: ObservedSteps,
+        x0: FloatArray,
+        P0: FloatArray,
+        Q: FloatArray,
+        R: FloatArray,
+        *,
+        predict_first: bool = False,
+        linearise: bool = False,
+    ) -> PassOutput:
+        """One pass for ``m`` parameter sets, each over its own log.
+
+        ``z`` ``(m, N, p)`` (the same missing entries in every log), ``x0`` ``(m, n)``,
+        ``P0`` ``(m, n, n)``, ``Q`` ``(m, n, n)``, ``R`` ``(m, p, p)``. ``x0``, ``P0`` are
+        the prior of ``z[:, 0]``, or (``predict_first``) the state one predict before it.
+        """
+        m, N, p = z.shape
+        n = x0.shape[1]
+        n_sig = 2 * n + 1
+        Wm = self.Wm
+        Wc = self.Wc[None, :, None]
+        x, P = np.array(x0, dtype=np.float64), np.array(P0, dtype=np.float64)
+        e = np.full((m, N, p), np.nan)
+        S_all = np.full((m, N, p, p), np.nan)
+        states = np.empty((m, N, n))
+        lin = _LinearisationLog(m, N, n, p) if linearise else None
+        broken = np.zeros(m, dtype=bool)
+        X = np.empty((m, n_sig, n))
+        hx_call = f"an ({m * n_sig}, {n}) array of sigma points"
+        fx_call = f"an ({m * n_sig}, {n}) array of sigma points and dt"
+        with np.errstate(all="ignore"):
+            for k in range(-1 if predict_first else 0, N):
+                if k >= 0:
+                    o = steps.index[k]
+                    X, x, P = self._safe_sigmas(x, P, X, broken)
+                    if o.size:
+                        Z = _checked(
+                            self.hx(X.reshape(m * n_sig, n), **self.hx_args),
+                            (m * n_sig, p),
+                            "hx",
+                            hx_call,
+                        ).reshape(m, n_sig, p)
+                        full = o.size == p
+                        if not full:
+                            Z = Z[:, :, o]
+                        zp = Z.swapaxes(1, 2) @ Wm
+                        dZ = Z - zp[:, None, :]
+                        dZw = (dZ * Wc).swapaxes(1, 2)
+                        S = dZw @ dZ + (R if full else R[:, o[:, None], o[None, :]])
+                        Pxz = (X - x[:, None, :]).swapaxes(1, 2) @ dZw.swapaxes(1, 2)
+                        K = np.linalg.solve(S, Pxz.swapaxes(1, 2)).swapaxes(1, 2)
+                        y = (z[:, k, o] if not full else z[:, k]) - zp
+                        if lin is not None:
+                            lin.update(k, o, Pxz, P, K)
+                        x = x + (K @ y[:, :, None])[:, :, 0]
+                        P = P - K @ S @ K.swapaxes(1, 2)
+                        if full:
+                            e[:, k] = y
+                            S_all[:, k] = S
+                        else:
+                            e[:, k, o] = y
+                            S_all[:, k, o[:, None], o[None, :]] = S
+                    states[:, k] = x
+                    if k == N - 1:
+                        break
+                X, x, P = self._safe_sigmas(x, P, X, broken)
+                Xf = _checked(
+                    self.fx(X.reshape(m * n_sig, n), self.dt, **self.fx_args),
+                    (m * n_sig, n),
+                    "fx",
+                    fx_call,
+                ).reshape(m, n_sig, n)
+                x_new = Xf.swapaxes(1, 2) @ Wm
+                dXf = Xf - x_new[:, None, :]
+                dXw = (dXf * Wc).swapaxes(1, 2)
+                if lin is not None and k >= 0:
+                    lin.predict(k, dXw @ (X - x[:, None, :]), P)
+                P = dXw @ dXf + Q
+                x = x_new
+        loglik = log_likelihood(e, S_all, steps)
+        loglik[broken] = -np.inf
+        return PassOutput(loglik, e, S_all, states, None if lin is None else lin.result())
+
+
+@dataclass(frozen=True, eq=False)
+class BatchEKF:
+    """filterpy's EKF (linear predict with ``F``, ``B``; nonlinear update), batched."""
+
+    F: FloatArray
+    HJacobian: Callable[..., Any]
+    Hx: Callable[..., Any]
+    B: FloatArray | None = None
+
+    def run(
+        self,
+        z: FloatArray,
+        steps: ObservedSteps,
+        x0: FloatArray,
+        P0: FloatArray,
+        Q: FloatArray,
+        R: FloatArray,
+        *,
+        u: FloatArray | None = None,
+        predict_first: bool = False,
+        linearise: bool = False,
+    ) -> PassOutput:
+        """One pass, as :meth:`BatchUKF.run` (``u``: ``(N, dim_u)`` controls for ``B``)."""
+        m, N, p = z.shape
+        n = x0.shape[1]
+        F, eye = self.F, np.eye(n)
+        x, P = np.array(x0, dtype=np.float64), np.array(P0, dtype=np.float64)
+        e = np.full((m, N, p), np.nan)
+        S_all = np.full((m, N, p, p), np.nan)
+        states = np.empty((m, N, n))
+        lin = _LinearisationLog(m, N, n, p) if linearise else None
+        drive = None if u is None or self.B is None else u @ self.B.T
+        call = f"an ({m}, {n}) array of states"
+        with np.errstate(all="ignore"):
+            for k in range(-1 if predict_first else 0, N):
+                if k >= 0:
+                    o = steps.index[k]
+                    if o.size:
+                        H = _checked(self.HJacobian(x), (m, p, n), "HJacobian", call)
+                        hz = _checked(self.Hx(x), (m, p), "Hx", call)
+                        full = o.size == p
+                        if not full:
+                            H, hz = H[:, o], hz[:, o]
+                        R_o = R if full else R[:, o[:, None], o[None, :]]
+                        PHt = P @ H.swapaxes(1, 2)
+                        S = H @ PHt + R_o
+                        K = np.linalg.solve(S, PHt.swapaxes(1, 2)).swapaxes(1, 2)
+                        y = (z[:, k] if full else z[:, k, o]) - hz
+                        if lin is not None:
+                            lin.H[:, k, o] = H
+                            lin.gains[:, k, :, o] = K.transpose(2, 0, 1)  # advanced indices lead
+                        x = x + (K @ y[:, :, None])[:, :, 0]
+                        IKH = eye - K @ H
+                        P = IKH @ P @ IKH.swapaxes(1, 2) + K @ R_o @ K.swapaxes(1, 2)
+                        if full:
+                            e[:, k] = y
+                            S_all[:, k] = S
+                        else:
+                            e[:, k, o] = y
+                            S_all[:, k, o[:, None], o[None, :]] = S
+                    states[:, k] = x
+                    if lin is not None:
+                        lin.F[:, k] = F
+                    if k == N - 1:
+                        break
+                x = x @ F.T
+                if drive is not None and k >= 0:
+                    x = x + drive[k]
+                P = F @ P @ F.T + Q
+        loglik = log_likelihood(e, S_all, steps)
+        return PassOutput(loglik, e, S_all, states, None if lin is None else lin.result())
+
+
+class _LinearisationLog:
+    """Collects :class:`Linearisation` along the pass of every parameter set."""
+
+    def __init__(self, m: int, N: int, n: int, p: int) -> None:
+        self.F = np.zeros((m, N, n, n))
+        self.H = np.zeros((m, N, p, n))
+        self.gains = np.zeros((m, N, n, p))
+
+    def update(self, k: int, o: np.ndarray, Pxz: FloatArray, P: FloatArray, K: FloatArray) -> None:
+        """``H_k = P_xz^T P^-1`` (statistical linearisation of ``hx`` at the prior)."""
+        H = np.linalg.solve(P, Pxz).swapaxes(1, 2)  # (m, p_o, n)
+        if o.size == self.H.shape[2]:
+            self.H[:, k] = H
+            self.gains[:, k] = K
+        else:
+            self.H[:, k, o] = H
+            self.gains[:, k, :, o] = K.transpose(2, 0, 1)  # advanced indices lead
+
+    def predict(self, k: int, cross: FloatArray, P_post: FloatArray) -> None:
+        """``F_k = P_{f x} P_post^-1`` (statistical linearisation of ``fx``)."""
+        self.F[:, k] = np.linalg.solve(P_post, cross.swapaxes(1, 2)).swapaxes(1, 2)
+
+    def result(self) -> Linearisation:
+        """The collected record (the last step's ``F`` is that of the step before)."""
+        if self.F.shape[1] > 1:
+            self.F[:, -1] = self.F[:, -2]
+        return Linearisation(self.F, self.H, self.gains)
