@@ -14,6 +14,7 @@ from ._estimate import METHODS, estimate
 from ._gain import SteadyStateGain, steady_state_gain
 from ._innovations import innovations
 from ._model import CovarianceStructure, LinearModel, NoiseStructure
+from ._nonlinear_result import NonlinearMLEEstimate, NonlinearTuningReport
 from ._result import (
     CMEstimate,
     IdentifiabilityReport,
@@ -24,6 +25,7 @@ from ._result import (
 )
 from ._simulate import simulate
 from ._tuning import TuningReport
+from .adapters._nonlinear_tune import estimate_nonlinear
 from .adapters.control import StateSpaceEstimate, estimate_statespace
 from .adapters.filterpy import Tuned, apply_tuning, tune, tune_from_innovations
 from .estimators._statistics import CMStatistics
@@ -50,6 +52,8 @@ __all__ = [
     "MLEEstimate",
     "NoiseCovEstimate",
     "NoiseStructure",
+    "NonlinearMLEEstimate",
+    "NonlinearTuningReport",
     "StateSpaceEstimate",
     "SteadyStateGain",
     "ThreeOMEstimate",
@@ -66,6 +70,7 @@ __all__ = [
     "estimate_cm",
     "estimate_cm_from_autocovariance",
     "estimate_mle",
+    "estimate_nonlinear",
     "estimate_statespace",
     "estimate_threeom",
     "exact_cramer_rao_bound",

@@ -18,6 +18,7 @@ __all__ = [
     "DivergenceError",
     "DivergenceWarning",
     "FileFormatError",
+    "FlatLikelihoodWarning",
     "IdentifiabilityError",
     "IndefiniteEstimateWarning",
     "ModelError",
@@ -116,6 +117,12 @@ class StartWarning(NoiseCovWarning):
 
 class TuningWarning(NoiseCovWarning):
     """The tuned filter needed a floor to be usable, or fails the innovation tests."""
+
+
+class FlatLikelihoodWarning(NoiseCovWarning):
+    """The likelihood of a nonlinear filter is flat in some direction of ``(Q, R)``: the
+    data cannot tell those parameters apart (the warning names the direction), so their
+    standard errors are NaN and the estimate along it is arbitrary."""
 
 
 class ConvergenceWarning(NoiseCovWarning):

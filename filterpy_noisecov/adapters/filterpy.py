@@ -19,6 +19,7 @@ from .._autocovariance import sample_autocovariance
 from .._identifiability import Hint, Vocabulary
 from .._linalg import FloatArray, project_psd
 from .._model import CovarianceStructure, LinearModel, NoiseStructure, StructureSpec
+from .._nonlinear_result import NonlinearTuningReport
 from .._tuning import TuningReport, tuning_report
 from .._validation import as_float_array, short_repr
 from ..estimators.cm import (
@@ -29,6 +30,7 @@ from ..estimators.cm import (
 )
 from ..exceptions import DataError, DimensionError, IdentifiabilityError, ModelError
 from ._common import TuningJob, reworded
+from ._nonlinear import is_nonlinear_filter
 
 QStructure = Literal["full", "diagonal", "scale", "factor"]
 
@@ -67,10 +69,11 @@ FILTER_VOCABULARY = Vocabulary(
 
 
 class Tuned(NamedTuple):
-    """``(filter, estimate)``: the tuned copy of the filter and the tuning report."""
+    """``(filter, estimate)``: the tuned copy of the filter and the tuning report
+    (:class:`NonlinearTuningReport` for a UKF or EKF)."""
 
     filter: Any
-    estimate: TuningReport
+    estimate: TuningReport | NonlinearTuningReport
 
 
 class FilterModel(NamedTuple):
@@ -408,12 +411,17 @@ def tune(
     zs: Any,
     *,
     us: ArrayLike | Sequence[Any] | None = None,
-    method: str = "cm",
+    method: str | None = None,
     q_structure: QStructure | StructureSpec = "full",
     r_structure: StructureSpec = "full",
     **options: Any,
 ) -> Tuned:
     """Estimate Q and R from a measurement log and return a tuned copy of the filter.
+
+    A filterpy ``UnscentedKalmanFilter`` or ``ExtendedKalmanFilter`` (pass
+    ``HJacobian=..., Hx=...`` for the latter) is tuned by maximising its own
+    innovation likelihood: see :func:`filterpy_noisecov.adapters.tune_nonlinear`
+    for its options (``start``, ``vectorized``, ``predict_first``, ...).
 
     The filter's own F, H, B describe the model and its current Q, R give
     the starting gain. With ``method="cm"`` the estimate is refined: after
@@ -441,7 +449,7 @@ def tune(
         exact Kalman filter of each Q, R (see :func:`filterpy_noisecov._tuning.diagnose`).
     us : (N, dim_u) array_like or list, optional
         Control inputs (``predict(u)``), required when ``kf.B`` is set.
-    method : str, default "cm"
+    method : str, default "cm" ("mle" for a UKF or EKF)
         A registered method: the correlation method (refined: ``refine=True``
         is its tuning default) or 3-OM (one recursive pass from ``kf.Q``,
         ``kf.R``, ``kf.x``, ``kf.P``).
@@ -478,6 +486,20 @@ def tune(
     >>> float(kf.R[0, 0])  # the original filter is untouched
     0.1
     """
+    if is_nonlinear_filter(kf, options):
+        if method not in (None, "mle"):
+            raise ModelError(
+                f"a nonlinear filter is tuned by maximum likelihood (method='mle'), got "
+                f"method={method!r}; the correlation method serves as its start (start='cm')."
+            )
+        from ._nonlinear_tune import tune_nonlinear
+
+        return Tuned(
+            *tune_nonlinear(
+                kf, zs, us=us, q_structure=q_structure, r_structure=r_structure, **options
+            )
+        )
+    method = "cm" if method is None else method
     fm = model_from_filter(kf, q_structure)
     model = fm.model
     z = as_measurement_log(zs, model.n_outputs)
