@@ -52,7 +52,7 @@ def _size(kf: Any, name: str) -> int:
     return int(value)
 
 
-def _square(kf: Any, name: str, size: int) -> FloatArray:
+def _square(kf: Any, name: str, size: int, *, symmetric: bool = True) -> FloatArray:
     value = getattr(kf, name, None)
     if value is None:
         raise DimensionError(
@@ -72,7 +72,7 @@ def _square(kf: Any, name: str, size: int) -> FloatArray:
         raise DimensionError(
             f"kf.{name} contains NaN or infinite values; all entries must be finite."
         )
-    return np.asarray(0.5 * (arr + arr.T))
+    return np.asarray(0.5 * (arr + arr.T)) if symmetric else np.array(arr)
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,19 +228,20 @@ class NonlinearFilter:
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         HJ, Hx = self.HJacobian, self.Hx
         assert HJ is not None and Hx is not None  # read_nonlinear_filter checked them
-        column = np.ndim(f.x) == 2
-        if o.size == self.p:
-            H = np.asarray(HJ(f.x), dtype=np.float64).reshape(self.p, self.n)
-            f.update(zk.reshape(-1, 1) if column else zk.copy(), HJ, Hx)
+        n, p = self.n, self.p
+        shape = (-1, 1) if np.ndim(f.x) == 2 else (-1,)  # z shaped like the filter's x
+
+        def jacobian(x: Any) -> FloatArray:
+            return np.asarray(HJ(x), dtype=np.float64).reshape(p, n)[o]
+
+        def measure(x: Any) -> FloatArray:
+            return np.asarray(Hx(x), dtype=np.float64).reshape(-1)[o].reshape(shape)
+
+        H = jacobian(f.x)
+        if o.size == p:
+            f.update(zk.reshape(shape), jacobian, measure)
         else:
-            H = np.asarray(HJ(f.x), dtype=np.float64).reshape(self.p, self.n)[o]
-            shape = (-1, 1) if column else (-1,)
-            f.update(
-                zk[o].reshape(shape),
-                lambda x: np.asarray(HJ(x), dtype=np.float64).reshape(self.p, self.n)[o],
-                lambda x: np.asarray(Hx(x), dtype=np.float64).reshape(-1)[o].reshape(shape),
-                R=R[np.ix_(o, o)],
-            )
+            f.update(zk[o].reshape(shape), jacobian, measure, R=R[np.ix_(o, o)])
         y = np.asarray(f.y, dtype=np.float64).reshape(-1)
         return y, np.asarray(f.S, dtype=np.float64), np.asarray(f.K, dtype=np.float64), H
 
@@ -308,7 +309,7 @@ def _batch(kf: Any, kind: Kind, n: int, HJacobian: Any, Hx: Any) -> BatchUKF | B
             f"class {type(kf).__name__} overrides {', '.join(overridden)}; tune with "
             "vectorized=False (the filter's own passes)."
         )
-    F = _square(kf, "F", n)
+    F = _square(kf, "F", n, symmetric=False)
     B = getattr(kf, "B", None)
     B_arr = None if B is None or np.ndim(B) == 0 else np.asarray(B, dtype=np.float64)
     return BatchEKF(F, HJacobian, Hx, B_arr)

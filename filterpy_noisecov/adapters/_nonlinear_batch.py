@@ -36,8 +36,8 @@ def _checked(value: Any, shape: tuple[int, ...], name: str, call: str) -> FloatA
     """A batch function's result as float, or a DimensionError naming the function."""
     out = np.asarray(value, dtype=np.float64)
     if out.shape != shape:
-        if out.size == int(np.prod(shape)):
-            return out.reshape(shape)
+        if out.ndim and out.shape[0] == shape[0] and out.size == int(np.prod(shape)):
+            return out.reshape(shape)  # e.g. (M,) for (M, 1): the batch axis leads
         raise DimensionError(
             f"with vectorized=True, {name} is called on a batch ({call}) and must return shape "
             f"{shape}, but it returned shape {out.shape}; write it for a stack of states "
