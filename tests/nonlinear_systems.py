@@ -96,13 +96,14 @@ def radar_jacobian(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Radar:
-    """White-acceleration target (``Q = var * Q_discrete_white_noise`` per axis) and a
+    """White-acceleration target (``Q = var * Q_discrete_white_noise`` per axis), far enough
+    in the first quadrant that its bearing never wraps at +-pi over a log, and a
     range-bearing radar with noise ``diag(r_range, r_bearing)``."""
 
-    var: float = 0.05
+    var: float = 0.01
     r_range: float = 25.0
     r_bearing: float = 1e-4
-    x0: tuple[float, float, float, float] = (1500.0, -5.0, 1000.0, 8.0)
+    x0: tuple[float, float, float, float] = (6000.0, 2.0, 5000.0, -2.0)
 
     @property
     def shape(self) -> np.ndarray:

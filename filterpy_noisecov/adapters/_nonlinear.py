@@ -232,10 +232,10 @@ class NonlinearFilter:
         shape = (-1, 1) if np.ndim(f.x) == 2 else (-1,)  # z shaped like the filter's x
 
         def jacobian(x: Any) -> FloatArray:
-            return np.asarray(HJ(x), dtype=np.float64).reshape(p, n)[o]
+            return np.asarray(np.asarray(HJ(x), dtype=np.float64).reshape(p, n)[o])
 
         def measure(x: Any) -> FloatArray:
-            return np.asarray(Hx(x), dtype=np.float64).reshape(-1)[o].reshape(shape)
+            return np.asarray(np.asarray(Hx(x), dtype=np.float64).reshape(-1)[o].reshape(shape))
 
         H = jacobian(f.x)
         if o.size == p:

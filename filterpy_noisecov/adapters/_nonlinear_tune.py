@@ -266,18 +266,32 @@ def _starting_point(
     candidates: list[tuple[str, Any]] = [("filter", _one(out_f.log_likelihood))]
     if start == "filter":
         return theta_f, out_f, ["filter"] * runs, candidates, notes
-    lin = out_f.linearisation
-    theta_c = theta_f.copy()
-    cm_ok = np.zeros(runs, dtype=bool)
-    failures = []
-    for r in range(runs):
-        try:
-            assert lin is not None
-            Qc, Rc = linearised_cm(lin, out_f.innovations[r], G, problem.structure, run=r)
-            theta_c[r] = problem.theta_of(Qc[None], Rc[None])[0]
-            cm_ok[r] = np.all(np.isfinite(theta_c[r]))
-        except (NoiseCovError, np.linalg.LinAlgError) as exc:
-            failures.append(str(exc))
+    # Two rounds of CM: the first on the guess's linearisation (a poor gain makes it noisy),
+    # the second on the linearisation of the first round's estimate.
+    theta_c, cm_ok, failures = _cm_round(problem, out_f, theta_f, Qw0, nl.R)
+    ll_c = np.full(runs, np.nan)
+    out_c = None
+    if np.any(cm_ok):
+        out_1 = passes(*_filter_noise(problem, theta_c[cm_ok]), every[cm_ok], True)
+        problem.n_passes += 1 if problem.batched else int(cm_ok.sum())
+        problem.n_evaluations += int(cm_ok.sum())
+        ll_c[cm_ok] = out_1.log_likelihood
+        theta_2, ok_2, _ = _cm_round(problem, out_1, theta_c[cm_ok], Qw0, nl.R)
+        if np.any(ok_2):
+            rows = every[cm_ok][ok_2]
+            out_2 = problem.evaluate(theta_2[ok_2], rows)
+            better = out_2.log_likelihood > ll_c[rows]
+            theta_c[rows[better]] = theta_2[ok_2][better]
+            ll_c[rows[better]] = out_2.log_likelihood[better]
+            out_c = _merge(
+                _strip(out_1),
+                out_2,
+                np.isin(np.arange(out_1.log_likelihood.size), np.flatnonzero(ok_2)[better]),
+                np.cumsum(ok_2) - 1,
+                np.arange(out_1.log_likelihood.size),
+            )
+        else:
+            out_c = _strip(out_1)
     if failures:
         notes.append(
             f"the correlation-method start failed in {len(failures)} run(s) ({failures[0]}); "
@@ -288,10 +302,6 @@ def _starting_point(
             f"start='cm' failed: {failures[0] if failures else 'no finite estimate'}; use "
             "start='filter' (the filter's own Q, R)."
         )
-    out_c = problem.evaluate(theta_c[cm_ok], every[cm_ok]) if np.any(cm_ok) else None
-    ll_c = np.full(runs, np.nan)
-    if out_c is not None:
-        ll_c[cm_ok] = out_c.log_likelihood
     candidates.append(("cm", _one(ll_c)))
     take_c = cm_ok & (
         (ll_c > out_f.log_likelihood) | (start == "cm") | ~np.isfinite(out_f.log_likelihood)
@@ -310,6 +320,46 @@ def _starting_point(
         first = _merge(out_f, out_c, take_c, pos, index)
     labels = ["cm" if t else "filter" for t in take_c]
     return theta, first, labels, candidates, notes
+
+
+def _filter_noise(problem: NonlinearProblem, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``Q`` in the filter's coordinates and ``R`` of ``theta``."""
+    Qw, R = problem.matrices(theta)
+    G = problem.noise_input
+    return G @ Qw @ G.T, R
+
+
+def _strip(out: PassOutput) -> PassOutput:
+    return PassOutput(out.log_likelihood, out.innovations, out.covariances, out.states)
+
+
+def _cm_round(
+    problem: NonlinearProblem,
+    out: PassOutput,
+    theta: FloatArray,
+    Qw0: FloatArray,
+    R0: FloatArray,
+) -> tuple[FloatArray, np.ndarray, list[str]]:
+    """CM on the linearisation of each parameter set of ``out``: ``theta`` (the input where
+    it failed), which succeeded, and the failures. A zero variance of the (PSD-constrained)
+    CM answer is lifted to a thousandth of the guess's (a logarithm has no zero)."""
+    lin = out.linearisation
+    assert lin is not None
+    theta = theta.copy()
+    ok = np.zeros(theta.shape[0], dtype=bool)
+    failures: list[str] = []
+    for r in range(theta.shape[0]):
+        try:
+            Qc, Rc = linearised_cm(
+                lin, out.innovations[r], problem.noise_input, problem.structure, run=r
+            )
+        except (NoiseCovError, np.linalg.LinAlgError) as exc:
+            failures.append(str(exc))
+            continue
+        lifted = problem.theta_of((Qc + 1e-3 * Qw0)[None], (Rc + 1e-3 * R0)[None])[0]
+        if np.all(np.isfinite(lifted)):
+            theta[r], ok[r] = lifted, True
+    return theta, ok, failures
 
 
 def _merge(

@@ -63,7 +63,7 @@ FLAT_RTOL = 1e-6
 #: Longest scoring step in a log coordinate (a factor e^2 on a variance).
 MAX_LOG_STEP = 2.0
 #: Most step halvings of the line search.
-MAX_HALVINGS = 20
+MAX_HALVINGS = 12
 
 PassFunction = Callable[[FloatArray, FloatArray, np.ndarray], PassOutput]
 
@@ -197,12 +197,21 @@ def _sensitivities(
     return g, 0.5 * (info + np.swapaxes(info, 1, 2))
 
 
+#: Scoring ignores directions whose scaled information is below this share of the largest.
+PSEUDO_INVERSE_RTOL = 1e-9
+
+
 def _direction(info: FloatArray, g: FloatArray) -> FloatArray:
-    """``I^-1 g`` with the information's eigenvalues floored (a flat direction takes no step)."""
-    w, v = np.linalg.eigh(info)
+    """``I^+ g``: the scoring step, with the information scaled to unit diagonal and its
+    near-null directions (a flat likelihood) left out, so that no step is taken along them."""
+    d = np.sqrt(np.maximum(np.diagonal(info, axis1=1, axis2=2), 1e-300))
+    scaled = info / (d[:, :, None] * d[:, None, :])
+    w, v = np.linalg.eigh(scaled)
     top = np.abs(w).max(axis=1, keepdims=True)
-    w = np.maximum(w, 1e-10 * top + 1e-300)
-    return np.asarray(np.einsum("rij,rj->ri", v, np.einsum("rji,rj->ri", v, g) / w))
+    keep = w > PSEUDO_INVERSE_RTOL * top
+    inverse_w = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    step = np.einsum("rij,rj->ri", v, np.einsum("rji,rj->ri", v, g / d) * inverse_w)
+    return np.asarray(step / d)
 
 
 @dataclass
