@@ -174,11 +174,30 @@ def estimate_nonlinear(
     kf : filterpy UnscentedKalmanFilter or ExtendedKalmanFilter
         Never modified.
     zs : (N, dim_z) array, list, Saver, or (n_runs, N, dim_z) array
-        One log, or a stack of logs (the same missing entries) estimated side by side.
+        One log, or a stack of logs (the same missing entries) estimated side by side
+        (Monte Carlo: with ``vectorized=True`` every run's passes share one batch).
+    HJacobian, Hx, us, q_structure, r_structure, start, vectorized, predict_first
+        As in :func:`tune_nonlinear`.
+    max_iterations : int, default 50
+        Most scoring iterations.
+    tolerance : float, default 1e-4
+        Stop when a step promises less log-likelihood than this.
 
     Returns
     -------
     NonlinearMLEEstimate
+        ``entries`` and ``standard_errors`` (observed information by the delta method),
+        ``log_likelihood``, ``n_passes``, ``start`` and ``start_candidates``,
+        ``identifiability`` (the flat directions, if any).
+
+    Warns
+    -----
+    FlatLikelihoodWarning
+        The curvature vanishes along a direction of the entries (named).
+    ConvergenceWarning
+        The search stopped at ``max_iterations``.
+    ShortLogWarning
+        A standard error above half its parameter.
 
     Examples
     --------
