@@ -31,6 +31,33 @@ from ._nonlinear_pass import Linearisation, ObservedSteps, PassOutput, log_likel
 
 __all__ = ["BatchEKF", "BatchUKF"]
 
+try:  # numpy's own gufuncs without np.linalg's per-call checks (a few us on tiny matrices)
+    from numpy.linalg import _umath_linalg as _gufuncs
+
+    _CHOLESKY: Any = _gufuncs.cholesky_lo
+    _SOLVE: Any = _gufuncs.solve
+except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+    _CHOLESKY = _SOLVE = None
+
+
+def _cholesky(A: FloatArray) -> FloatArray:
+    """Lower Cholesky factors of a stack; LinAlgError if one is not positive definite."""
+    if _CHOLESKY is None:  # pragma: no cover
+        return np.asarray(np.linalg.cholesky(A))
+    L = _CHOLESKY(A, signature="d->d")  # NaN where not positive definite
+    if not np.isfinite(L[..., -1, -1]).all():
+        raise np.linalg.LinAlgError("not positive definite")
+    return np.asarray(L)
+
+
+def _solve(S: FloatArray, B: FloatArray) -> FloatArray:
+    """``S^-1 B`` for stacks ``(m, q, q)``, ``(m, q, c)`` (a division when ``q = 1``)."""
+    if S.shape[-1] == 1:
+        return np.asarray(B / S)
+    if _SOLVE is None:  # pragma: no cover
+        return np.asarray(np.linalg.solve(S, B))
+    return np.asarray(_SOLVE(S, B, signature="dd->d"))
+
 
 def _checked(value: Any, shape: tuple[int, ...], name: str, call: str) -> FloatArray:
     """A batch function's result as float, or a DimensionError naming the function."""
@@ -63,7 +90,7 @@ class BatchUKF:
         """``(m, 2n + 1, n)`` sigma points ``x``, ``x + U_k``, ``x - U_k`` (``U^T U = c P``)
         written into ``out``."""
         n = x.shape[1]
-        U = np.swapaxes(np.linalg.cholesky(self.lambda_plus_n * P), 1, 2)
+        U = np.swapaxes(_cholesky(self.lambda_plus_n * P), 1, 2)
         out[:, 0] = x
         np.add(x[:, None, :], U, out=out[:, 1 : n + 1])
         np.subtract(x[:, None, :], U, out=out[:, n + 1 :])
@@ -139,7 +166,7 @@ class BatchUKF:
                         dZw = (dZ * Wc).swapaxes(1, 2)
                         S = dZw @ dZ + (R if full else R[:, o[:, None], o[None, :]])
                         Pxz = (X - x[:, None, :]).swapaxes(1, 2) @ dZw.swapaxes(1, 2)
-                        K = np.linalg.solve(S, Pxz.swapaxes(1, 2)).swapaxes(1, 2)
+                        K = _solve(S, Pxz.swapaxes(1, 2)).swapaxes(1, 2)
                         y = (z[:, k, o] if not full else z[:, k]) - zp
                         if lin is not None:
                             lin.update(k, o, Pxz, P, K)
@@ -219,7 +246,7 @@ class BatchEKF:
                         R_o = R if full else R[:, o[:, None], o[None, :]]
                         PHt = P @ H.swapaxes(1, 2)
                         S = H @ PHt + R_o
-                        K = np.linalg.solve(S, PHt.swapaxes(1, 2)).swapaxes(1, 2)
+                        K = _solve(S, PHt.swapaxes(1, 2)).swapaxes(1, 2)
                         y = (z[:, k] if full else z[:, k, o]) - hz
                         if lin is not None:
                             lin.H[:, k, o] = H
