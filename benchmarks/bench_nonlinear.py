@@ -218,8 +218,8 @@ def _pass_time(kf: Any, z: np.ndarray, info: dict[str, Any], vectorized: bool, s
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    sizes = [500] if quick else [1000, 10_000]
-    plain_max = 500 if quick else 10_000
+    sizes = [300] if quick else [1000, 10_000]
+    plain_max = 300 if quick else 10_000
     rows = []
     passes = []
     for name, make in SYSTEMS.items():
