@@ -159,9 +159,17 @@ class NonlinearProblem:
 
 
 def _steps(problem: NonlinearProblem, theta: FloatArray, base: float) -> FloatArray:
-    """Difference steps ``(r, k)``: ``base`` in log coordinates, relative to the size of the
-    coordinate (at least that of its matrix) otherwise."""
-    size = np.maximum(np.abs(theta), 1e-3)
+    """Difference steps ``(r, k)``: ``base`` in log coordinates; otherwise ``base`` times the
+    coordinate's size, at least its matrix's (a Cholesky entry: the largest standard
+    deviation; a linear entry: the largest variance)."""
+    Qw, R = problem.matrices(theta)
+    sizes = []
+    for param, M in ((problem.param_Q, Qw), (problem.param_R, R)):
+        top = np.abs(np.diagonal(M, axis1=-2, axis2=-1)).max(axis=-1, initial=0.0)
+        unit = np.sqrt(top) if param.kind == "log" else top
+        sizes.append(np.repeat(unit[:, None], param.n_parameters, axis=1))
+    unit = np.maximum(np.concatenate(sizes, axis=1), 1e-300)
+    size = np.maximum(np.abs(theta), unit)
     return np.where(problem.is_log, base, base * size)
 
 
