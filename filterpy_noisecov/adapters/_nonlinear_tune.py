@@ -14,17 +14,14 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
-import scipy.stats
 
 from .._linalg import FloatArray
 from .._model import CovarianceStructure, NoiseStructure, StructureSpec
 from .._nonlinear_result import NonlinearMLEEstimate, NonlinearTuningReport
 from .._result import IdentifiabilityReport
-from .._tuning import TEST_LEVEL
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import as_float_array
 from .._warnings import warn
-from ..diagnostics import WhitenessReport, whiteness
 from ..estimators._nonlinear_mle import (
     Fit,
     NonlinearProblem,
@@ -34,17 +31,17 @@ from ..estimators._nonlinear_mle import (
     flatness_report,
     maximise,
 )
-from ..estimators._nonlinear_start import linearised_cm
+from ..estimators._nonlinear_start import starting_point
 from ..exceptions import (
     ConvergenceWarning,
     DataError,
     DimensionError,
     FlatLikelihoodWarning,
     ModelError,
-    NoiseCovError,
     TuningWarning,
 )
 from ._nonlinear import NonlinearFilter, read_nonlinear_filter, tuned_copy
+from ._nonlinear_checks import diagnose, failed_tests
 from ._nonlinear_pass import ObservedSteps, PassOutput
 
 __all__ = ["estimate_nonlinear", "tune_nonlinear"]
@@ -254,149 +251,11 @@ def estimate_nonlinear(
         )
 
     problem = NonlinearProblem(passes, structure, G, steps, nl.batch is not None)
-    theta, first, labels, candidates, notes = _starting_point(problem, nl, Qw0, runs, start, passes)
+    theta, first, labels, candidates, notes = starting_point(
+        problem, nl.R, nl.name, Qw0, runs, start, passes
+    )
     fit = maximise(problem, theta, first, max_iterations=max_iterations, tolerance=tolerance)
     return _result(problem, nl, fit, labels, candidates, notes, z)
-
-
-def _starting_point(
-    problem: NonlinearProblem,
-    nl: NonlinearFilter,
-    Qw0: FloatArray,
-    runs: int,
-    start: str,
-    passes: Callable[..., PassOutput],
-) -> tuple[FloatArray, PassOutput, list[str], list[tuple[str, Any]], list[str]]:
-    """``theta`` per run, its pass, which start each run took and the starts' likelihoods."""
-    every = np.arange(runs)
-    theta_f = problem.theta_of(np.repeat(Qw0[None], runs, 0), np.repeat(nl.R[None], runs, 0))
-    Qw, R = problem.matrices(theta_f)
-    G = problem.noise_input
-    problem.n_passes += 1 if problem.batched else runs
-    problem.n_evaluations += runs
-    out_f = passes(G @ Qw @ G.T, R, every, start != "filter")
-    notes: list[str] = []
-    if not np.any(np.isfinite(out_f.log_likelihood)) and start == "filter":
-        raise ModelError(
-            f"the {nl.name} breaks down on the log with its own Q and R (an innovation "
-            "covariance S is not positive definite or a value is not finite); give the filter "
-            "Q and R of the right size, or try start='cm'."
-        )
-    candidates: list[tuple[str, Any]] = [("filter", _one(out_f.log_likelihood))]
-    if start == "filter":
-        return theta_f, out_f, ["filter"] * runs, candidates, notes
-    # Two rounds of CM: the first on the guess's linearisation (a poor gain makes it noisy),
-    # the second on the linearisation of the first round's estimate.
-    theta_c, cm_ok, failures = _cm_round(problem, out_f, theta_f, Qw0, nl.R)
-    ll_c = np.full(runs, np.nan)
-    out_c = None
-    if np.any(cm_ok):
-        out_1 = passes(*_filter_noise(problem, theta_c[cm_ok]), every[cm_ok], True)
-        problem.n_passes += 1 if problem.batched else int(cm_ok.sum())
-        problem.n_evaluations += int(cm_ok.sum())
-        ll_c[cm_ok] = out_1.log_likelihood
-        theta_2, ok_2, _ = _cm_round(problem, out_1, theta_c[cm_ok], Qw0, nl.R)
-        if np.any(ok_2):
-            rows = every[cm_ok][ok_2]
-            out_2 = problem.evaluate(theta_2[ok_2], rows)
-            better = out_2.log_likelihood > ll_c[rows]
-            theta_c[rows[better]] = theta_2[ok_2][better]
-            ll_c[rows[better]] = out_2.log_likelihood[better]
-            out_c = _merge(
-                _strip(out_1),
-                out_2,
-                np.isin(np.arange(out_1.log_likelihood.size), np.flatnonzero(ok_2)[better]),
-                np.cumsum(ok_2) - 1,
-                np.arange(out_1.log_likelihood.size),
-            )
-        else:
-            out_c = _strip(out_1)
-    if failures:
-        notes.append(
-            f"the correlation-method start failed in {len(failures)} run(s) ({failures[0]}); "
-            "those started from the filter's Q, R."
-        )
-    if start == "cm" and not np.any(cm_ok):
-        raise ModelError(
-            f"start='cm' failed: {failures[0] if failures else 'no finite estimate'}; use "
-            "start='filter' (the filter's own Q, R)."
-        )
-    candidates.append(("cm", _one(ll_c)))
-    take_c = cm_ok & (
-        (ll_c > out_f.log_likelihood) | (start == "cm") | ~np.isfinite(out_f.log_likelihood)
-    )
-    take_c &= np.isfinite(np.where(cm_ok, ll_c, -np.inf))
-    if not np.all(np.isfinite(np.where(take_c, ll_c, out_f.log_likelihood))):
-        raise ModelError(
-            f"the {nl.name} breaks down on the log with its own Q and R and with the "
-            "correlation method's start; give the filter Q and R of the right size."
-        )
-    theta = np.where(take_c[:, None], theta_c, theta_f)
-    first = out_f
-    if out_c is not None and np.any(take_c):
-        index = np.arange(runs)
-        pos = np.cumsum(cm_ok) - 1
-        first = _merge(out_f, out_c, take_c, pos, index)
-    labels = ["cm" if t else "filter" for t in take_c]
-    return theta, first, labels, candidates, notes
-
-
-def _filter_noise(problem: NonlinearProblem, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``Q`` in the filter's coordinates and ``R`` of ``theta``."""
-    Qw, R = problem.matrices(theta)
-    G = problem.noise_input
-    return G @ Qw @ G.T, R
-
-
-def _strip(out: PassOutput) -> PassOutput:
-    return PassOutput(out.log_likelihood, out.innovations, out.covariances, out.states)
-
-
-def _cm_round(
-    problem: NonlinearProblem,
-    out: PassOutput,
-    theta: FloatArray,
-    Qw0: FloatArray,
-    R0: FloatArray,
-) -> tuple[FloatArray, np.ndarray, list[str]]:
-    """CM on the linearisation of each parameter set of ``out``: ``theta`` (the input where
-    it failed), which succeeded, and the failures. A zero variance of the (PSD-constrained)
-    CM answer is lifted to a thousandth of the guess's (a logarithm has no zero)."""
-    lin = out.linearisation
-    assert lin is not None
-    theta = theta.copy()
-    ok = np.zeros(theta.shape[0], dtype=bool)
-    failures: list[str] = []
-    for r in range(theta.shape[0]):
-        try:
-            Qc, Rc = linearised_cm(
-                lin, out.innovations[r], problem.noise_input, problem.structure, run=r
-            )
-        except (NoiseCovError, np.linalg.LinAlgError) as exc:
-            failures.append(str(exc))
-            continue
-        lifted = problem.theta_of((Qc + 1e-3 * Qw0)[None], (Rc + 1e-3 * R0)[None])[0]
-        if np.all(np.isfinite(lifted)):
-            theta[r], ok[r] = lifted, True
-    return theta, ok, failures
-
-
-def _merge(
-    a: PassOutput, b: PassOutput, take_b: np.ndarray, pos: np.ndarray, index: np.ndarray
-) -> PassOutput:
-    """``a`` with the runs ``take_b`` replaced by ``b[pos]``."""
-    pick = np.where(take_b, pos, 0)
-
-    def mix(x: FloatArray, y: FloatArray) -> FloatArray:
-        shape = (-1,) + (1,) * (x.ndim - 1)
-        return np.where(take_b.reshape(shape), y[pick], x[index])
-
-    return PassOutput(
-        mix(a.log_likelihood, b.log_likelihood),
-        mix(a.innovations, b.innovations),
-        mix(a.covariances, b.covariances),
-        mix(a.states, b.states),
-    )
 
 
 def _one(values: FloatArray) -> Any:
@@ -506,41 +365,6 @@ def _start_ll(candidates: list[tuple[str, Any]], labels: list[str]) -> Any:
     return float(out[0]) if out.size == 1 else out
 
 
-def standardised(out: PassOutput, steps: ObservedSteps, run: int = 0) -> FloatArray:
-    """``chol(S_k)^-1 y_k`` over each step's observed entries (NaN where missing)."""
-    e = out.innovations[run]
-    S = out.covariances[run]
-    eps = np.full(e.shape, np.nan)
-    for o, rows in steps.groups:
-        L = np.linalg.cholesky(S[rows][:, o[:, None], o[None, :]])
-        eps[rows[:, None], o[None, :]] = np.linalg.solve(L, e[rows][:, o][:, :, None])[:, :, 0]
-    return eps
-
-
-def _diagnose(out: PassOutput, steps: ObservedSteps) -> WhitenessReport | None:
-    if not np.isfinite(out.log_likelihood[0]):
-        return None
-    try:
-        return whiteness(standardised(out, steps), np.eye(out.innovations.shape[-1]))
-    except (NoiseCovError, np.linalg.LinAlgError):
-        return None
-
-
-def _nis_failed(report: WhitenessReport) -> str:
-    p = report.autocorrelation.shape[-1]
-    values = report.n_observed_values
-    lo = p * scipy.stats.chi2.ppf(TEST_LEVEL / 2, values) / values
-    hi = p * scipy.stats.chi2.isf(TEST_LEVEL / 2, values) / values
-    problems = []
-    if report.p_value < TEST_LEVEL:
-        problems.append(f"not white (portmanteau p-value {report.p_value:.2g})")
-    if report.nis_mean is not None and not lo <= report.nis_mean <= hi:
-        problems.append(
-            f"inconsistent (mean NIS {report.nis_mean:.3g}, expected {lo:.3g}..{hi:.3g})"
-        )
-    return " and ".join(problems)
-
-
 def tune_nonlinear(
     kf: Any,
     zs: Any,
@@ -641,10 +465,10 @@ def tune_nonlinear(
         predict_first=predict_first,
     )
     passes = est.n_passes + (1 if nl.batch is not None else 2)
-    before = _diagnose(_part(both, 0), steps)
-    after = _diagnose(_part(both, 1), steps)
+    before = diagnose(_part(both, 0), steps)
+    after = diagnose(_part(both, 1), steps)
     if after is not None:
-        failed = _nis_failed(after)
+        failed = failed_tests(after)
         if failed:
             warn(
                 f"the tuned filter's standardised innovations on the log are {failed}: the "
