@@ -420,7 +420,8 @@ def tune(
 
     A filterpy ``UnscentedKalmanFilter`` or ``ExtendedKalmanFilter`` (pass
     ``HJacobian=..., Hx=...`` for the latter) is tuned by maximising its own
-    innovation likelihood: see :func:`filterpy_noisecov.adapters.tune_nonlinear`
+    innovation likelihood: see
+    :func:`filterpy_noisecov.adapters._nonlinear_tune.tune_nonlinear`
     for its options (``start``, ``vectorized``, ``predict_first``, ...).
 
     The filter's own F, H, B describe the model and its current Q, R give
