@@ -316,3 +316,14 @@ def test_refusals_name_the_argument_and_the_fix() -> None:
     with pytest.raises(ModelError, match="HJacobian and Hx are for an ExtendedKalmanFilter"):
         tune(ukf, z, HJacobian=radar_jacobian, Hx=radar_hx)
     assert pendulum_hx(np.zeros((3, 2))).shape == (3, 1)  # the test system itself is batched
+
+
+def test_a_variance_driven_to_zero_is_reported_not_called_flat() -> None:
+    silent = Pendulum(q=1e-12)  # no torque noise at all in the data
+    z, _ = silent.simulate(1, 1000, np.random.default_rng(11))
+    est = estimate_nonlinear(PENDULUM.filter(), z[0], q_structure="scale", vectorized=True)
+    assert est.at_zero.tolist() == [True, False] and bool(est.on_boundary)
+    assert float(est.entries[0]) < 1e-4 * 0.1 and est.identifiability.identifiable
+    se = est.standard_errors
+    assert np.isnan(se[0]) and abs(float(est.entries[1]) - silent.r) < 3 * se[1]
+    assert any("went to (near) zero" in note for note in est.notes)

@@ -25,6 +25,7 @@ from .._warnings import warn
 from ..estimators._nonlinear_mle import (
     Fit,
     NonlinearProblem,
+    at_zero,
     curvature,
     describe,
     entry_covariance,
@@ -281,10 +282,23 @@ def _result(
     reports: list[IdentifiabilityReport] = []
     cov = np.full((runs, k, k), np.nan)
     info = np.full((runs, k, k), np.nan)
+    zeros = at_zero(problem, fit, info_theta)
     for r in range(runs):
-        report = flatness_report(info_theta[r], jac[r], names)
+        free = np.flatnonzero(~zeros[r])  # a variance at zero is not a flat direction
+        block = np.ix_(free, free)
+        report = flatness_report(info_theta[r][block], jac[r][block], tuple(names[i] for i in free))
         reports.append(report)
-        cov[r], info[r] = entry_covariance(info_theta[r], jac[r], not report.identifiable)
+        cov[r][block], info[r][block] = entry_covariance(
+            info_theta[r][block], jac[r][block], not report.identifiable
+        )
+    if np.any(zeros):
+        which = [names[j] for j in np.flatnonzero(zeros.any(axis=0))]
+        where = "" if runs == 1 else f" in {int(zeros.any(axis=1).sum())} run(s)"
+        notes.append(
+            f"{', '.join(which)} went to (near) zero{where}: the likelihood is highest there "
+            "(the data show no such noise); no standard error for it (its interval is "
+            "one-sided, [0, upper]), the others' are those of the fit with it at zero."
+        )
     flat = [r for r in reports if not r.identifiable]
     if flat:
         lines = describe(flat[0])
@@ -333,7 +347,7 @@ def _result(
         entry_names=names,
         entries=pick(entries),
         parameter_covariance=pick(cov),
-        on_boundary=pick(np.zeros(runs, dtype=bool)),
+        on_boundary=pick(zeros.any(axis=1)),
         notes=tuple(notes),
         structure=structure,
         log_likelihood=pick(loglik),
@@ -341,7 +355,7 @@ def _result(
         bic=pick(k * np.log(max(samples, 1)) - 2.0 * loglik),
         converged=pick(fit.converged),
         iterations=pick(fit.iterations),
-        at_zero=pick(np.zeros((runs, k), dtype=bool)),
+        at_zero=pick(zeros),
         variances=problem.is_log.copy(),
         information=pick(info),
         n_observed=pick(n_obs),

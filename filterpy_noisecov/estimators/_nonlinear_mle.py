@@ -49,6 +49,7 @@ __all__ = [
     "FLAT_RTOL",
     "Fit",
     "NonlinearProblem",
+    "at_zero",
     "curvature",
     "flatness_report",
     "maximise",
@@ -233,6 +234,22 @@ class Fit:
     converged: BoolArray
     iterations: np.ndarray
     last: PassOutput | None = None  # the pass at theta (innovations of the fit)
+    theta0: FloatArray | None = None  # where the search started
+
+
+#: A log-variance this far (natural log) below its start, with no curvature, is at zero.
+ZERO_DROP = float(np.log(1e4))
+
+
+def at_zero(problem: NonlinearProblem, fit: Fit, information: FloatArray) -> BoolArray:
+    """``(r, k)``: log-variances the search drove to (near) zero, where the likelihood is
+    highest: more than :data:`ZERO_DROP` below their start and without curvature there
+    (a variance's log has no minimum at zero, so its curvature vanishes with it)."""
+    start = fit.theta if fit.theta0 is None else fit.theta0
+    diag = np.abs(np.diagonal(information, axis1=1, axis2=2))
+    top = np.nanmax(diag, axis=1, initial=0.0)[:, None]
+    flat = ~(diag > FLAT_RTOL * top)
+    return np.asarray(problem.is_log[None] & (fit.theta < start - ZERO_DROP) & flat)
 
 
 def _perturbed(theta: FloatArray, h: FloatArray) -> FloatArray:
@@ -276,6 +293,7 @@ def maximise(
         np.zeros(r, dtype=bool),
         np.zeros(r, dtype=np.int64),
         start,
+        theta.copy(),
     )
     pending: dict[int, PassOutput] = {}  # speculative perturbations of accepted points
     bases = [_take(base, np.array([i])) for i in range(r)]
@@ -472,6 +490,5 @@ def entry_covariance(
 
 
 def describe(report: IdentifiabilityReport) -> list[str]:
-    """The flat directions and the parameters without effect, as readable lines."""
-    lines = [f"{name} (no effect on the likelihood)" for name in report.negligible]
-    return lines + report.describe_null_space()
+    """The flat directions (a parameter without effect is one of them), as readable lines."""
+    return report.describe_null_space()
