@@ -327,3 +327,24 @@ def test_a_variance_driven_to_zero_is_reported_not_called_flat() -> None:
     se = est.standard_errors
     assert np.isnan(se[0]) and abs(float(est.entries[1]) - silent.r) < 3 * se[1]
     assert any("went to (near) zero" in note for note in est.notes)
+
+
+def test_ekf_controls_reach_predict_in_both_passes() -> None:
+    ekf = RADAR.filter()
+    ekf.B = np.kron(np.eye(2), np.array([[0.5], [1.0]]))  # commanded accelerations
+    rng = np.random.default_rng(12)
+    us = rng.normal(0.0, 0.2, (200, 2))
+    z = _radar_log(200, 12)
+    reference = copy.deepcopy(ekf)
+    total = 0.0
+    for k in range(z.shape[0]):
+        reference.update(z[k].reshape(2, 1), radar_jacobian, lambda x: radar_hx(x).reshape(2, 1))
+        total += reference.log_likelihood
+        reference.predict(u=us[k].reshape(2, 1))
+    fns = {"HJacobian": radar_jacobian, "Hx": radar_hx}
+    for vectorized in (False, True):
+        nl = read_nonlinear_filter(ekf, vectorized=vectorized, **fns)
+        out = _run(nl, z, ekf, ekf.Q, ekf.R, u=us)
+        assert out.log_likelihood[0] == pytest.approx(total, rel=1e-10)
+    with pytest.raises(DimensionError, match=r"kf\.B is set but us is None"):
+        tune(ekf, z, **fns)

@@ -19,6 +19,7 @@ from .._linalg import FloatArray
 from .._model import CovarianceStructure, NoiseStructure, StructureSpec
 from .._nonlinear_result import NonlinearMLEEstimate, NonlinearTuningReport
 from .._result import IdentifiabilityReport
+from .._threads import blas_limited
 from .._uncertainty import relative_standard_errors, warn_short_log
 from .._validation import as_float_array
 from .._warnings import warn
@@ -145,6 +146,7 @@ def _check_options(start: Any, max_iterations: Any, tolerance: Any, predict_firs
         raise ModelError(f"predict_first must be True or False, got {predict_first!r}.")
 
 
+@blas_limited  # small matrices in a loop over time: a second BLAS thread only waits
 def estimate_nonlinear(
     kf: Any,
     zs: Any,
