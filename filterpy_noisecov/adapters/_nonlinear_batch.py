@@ -61,6 +61,8 @@ def _solve(S: FloatArray, B: FloatArray) -> FloatArray:
 
 def _checked(value: Any, shape: tuple[int, ...], name: str, call: str) -> FloatArray:
     """A batch function's result as float, or a DimensionError naming the function."""
+    if type(value) is np.ndarray and value.shape == shape and value.dtype == np.float64:
+        return value  # the common case, without a copy or a conversion
     out = np.asarray(value, dtype=np.float64)
     if out.shape != shape:
         if out.ndim and out.shape[0] == shape[0] and out.size == int(np.prod(shape)):
@@ -163,15 +165,16 @@ class BatchUKF:
                             Z = Z[:, :, o]
                         zp = Z.swapaxes(1, 2) @ Wm
                         dZ = Z - zp[:, None, :]
-                        dZw = (dZ * Wc).swapaxes(1, 2)
-                        S = dZw @ dZ + (R if full else R[:, o[:, None], o[None, :]])
-                        Pxz = (X - x[:, None, :]).swapaxes(1, 2) @ dZw.swapaxes(1, 2)
-                        K = _solve(S, Pxz.swapaxes(1, 2)).swapaxes(1, 2)
+                        dZw = dZ * Wc
+                        S = dZw.swapaxes(1, 2) @ dZ + (R if full else R[:, o[:, None], o[None, :]])
+                        Pxz = (X - x[:, None, :]).swapaxes(1, 2) @ dZw
+                        Pzx = Pxz.swapaxes(1, 2)
+                        K = _solve(S, Pzx).swapaxes(1, 2)
                         y = (z[:, k, o] if not full else z[:, k]) - zp
                         if lin is not None:
                             lin.update(k, o, Pxz, P, K)
                         x = x + (K @ y[:, :, None])[:, :, 0]
-                        P = P - K @ S @ K.swapaxes(1, 2)
+                        P = P - K @ Pzx  # K S K^T, as K S = P_xz
                         if full:
                             e[:, k] = y
                             S_all[:, k] = S
