@@ -13,7 +13,9 @@ time of the whole tune (start, search, curvature, diagnostics) and per pass, and
 estimates against the truth. Beside them, the linear MLE (``estimate_mle``) on the model
 linearised along the tuned filter's trajectory (time-varying ``F_k``, ``H_k``; data
 simulated from it with the true noise, the same length, start and structure): what the
-same problem costs when it is linear. ``--quick``: short logs only.
+same problem costs when it is linear. A second table times single passes: plain
+(filterpy's loop), vectorised for one and for ``k + 1`` parameter sets, and per set of a
+batch of 50. ``--quick``: short logs only.
 """
 
 from __future__ import annotations
@@ -105,6 +107,8 @@ def radar(n_steps: int, rng: np.random.Generator) -> tuple[Any, np.ndarray, dict
 
 
 SYSTEMS = {"pendulum UKF": pendulum, "radar EKF": radar}
+#: Parameter sets of the batched-pass timing (a Monte Carlo of many logs, a Hessian stencil).
+BATCH_SETS = 50
 
 
 def _tune(kf: Any, z: np.ndarray, info: dict[str, Any], vectorized: bool) -> dict[str, Any]:
@@ -267,8 +271,9 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "### One pass over the log",
         "",
-        "| system | N | plain, 1 set | vectorised, 1 set | vectorised, k + 1 sets |",
-        "|---|---|---|---|---|",
+        "| system | N | plain, 1 set | vectorised, 1 set | vectorised, k + 1 sets "
+        "| vectorised, per set of a batch of 50 |",
+        "|---|---|---|---|---|---|",
     ]
     for p in result["passes"]:
         plain = p["plain_one_set"]
@@ -276,7 +281,8 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {p['system']} | {p['n_steps']} | "
             + (f"{1e3 * plain:.0f} ms" if plain is not None else "-")
             + f" | {1e3 * p['vectorised_one_set']:.0f} ms | "
-            f"{1e3 * p['vectorised_k_plus_1_sets']:.0f} ms ({p['sets']} sets) |"
+            f"{1e3 * p['vectorised_k_plus_1_sets']:.0f} ms ({p['sets']} sets) | "
+            f"{1e3 * p['vectorised_batch'] / p['vectorised_batch_sets']:.1f} ms |"
         )
     return "\n".join(lines)
 
