@@ -247,6 +247,8 @@ def run(quick: bool = False) -> dict[str, Any]:
                     "vectorised_one_set": _pass_time(kf, z, info, True, 1),
                     "vectorised_k_plus_1_sets": _pass_time(kf, z, info, True, k + 1),
                     "sets": k + 1,
+                    "vectorised_batch_sets": BATCH_SETS,
+                    "vectorised_batch": _pass_time(kf, z, info, True, BATCH_SETS),
                 }
             )
     return {"rows": rows, "passes": passes, "quick": quick}
