@@ -36,8 +36,8 @@ from filterpy_noisecov import (
     simulate,
     tune,
 )
+from filterpy_noisecov._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.adapters._nonlinear import read_nonlinear_filter
-from filterpy_noisecov.adapters._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.exceptions import NoiseCovWarning
 
 DT, OMEGA2, DAMPING = 0.05, 9.81, 0.02

@@ -25,6 +25,7 @@ import bench_dask
 import bench_floor
 import bench_gaps
 import bench_mle
+import bench_nonlinear
 import bench_peers
 import bench_scale
 import bench_threeom
@@ -47,6 +48,7 @@ BENCHMARKS = {
     "floor_psd": floor_psd,
     "gaps": bench_gaps,
     "dask": bench_dask,
+    "nonlinear": bench_nonlinear,
 }
 
 

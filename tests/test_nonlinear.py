@@ -21,8 +21,8 @@ from filterpy_noisecov import (
     simulate,
     tune,
 )
+from filterpy_noisecov._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.adapters._nonlinear import read_nonlinear_filter
-from filterpy_noisecov.adapters._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.exceptions import DimensionError, ModelError
 
 from .nonlinear_systems import (

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from filterpy_noisecov import estimate_nonlinear
+from filterpy_noisecov._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.adapters._nonlinear import read_nonlinear_filter
-from filterpy_noisecov.adapters._nonlinear_pass import ObservedSteps
 
 from .nonlinear_systems import Pendulum, Radar, radar_hx, radar_jacobian
 

@@ -259,9 +259,9 @@ LAYERS = [
     },
     {"_filters"},
     {"_simulate", "_innovations", "_gain"},
-    {"_autocovariance", "_crlb", "_likelihood", "diagnostics", "examples"},
+    {"_autocovariance", "_crlb", "_likelihood", "_nonlinear_pass", "diagnostics", "examples"},
     {"estimators"},
-    {"_tuning", "_estimate"},
+    {"_tuning", "_estimate", "_nonlinear_result"},
     {"adapters"},
     {"_files", "_demo", "testing"},
     {"_stream_files"},
@@ -297,7 +297,12 @@ def test_no_upstream_module_imports_a_downstream_one():
 #: fast, and python-control (a second to import) is loaded only when a system is used.
 LAZY_IMPORTERS = {"cli", "adapters.control", "testing.strategies"}
 #: The only modules that may import filterpy or python-control.
-THIRD_PARTY_MODELS = {"adapters.filterpy", "adapters.control", "testing.strategies"}
+THIRD_PARTY_MODELS = {
+    "adapters.filterpy",
+    "adapters._nonlinear",
+    "adapters.control",
+    "testing.strategies",
+}
 
 
 #: Third-party modules imported where they are used: optional extras, or slow to import.

@@ -19,12 +19,13 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
 
 from .._linalg import FloatArray
+from .._nonlinear_pass import Linearisation, ObservedSteps, PassOutput, log_likelihood
 from .._validation import as_float_array
 from ..exceptions import DimensionError, ModelError
 from ._nonlinear_batch import BatchEKF, BatchUKF
-from ._nonlinear_pass import Linearisation, ObservedSteps, PassOutput, log_likelihood
 
 __all__ = ["NonlinearFilter", "is_nonlinear_filter", "read_nonlinear_filter", "tuned_copy"]
 
@@ -227,7 +228,8 @@ class NonlinearFilter:
         self, f: Any, zk: FloatArray, o: np.ndarray, R: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         HJ, Hx = self.HJacobian, self.Hx
-        assert HJ is not None and Hx is not None  # read_nonlinear_filter checked them
+        if HJ is None or Hx is None:  # read_nonlinear_filter asks for them
+            raise ModelError("an ExtendedKalmanFilter pass needs HJacobian and Hx.")
         n, p = self.n, self.p
         shape = (-1, 1) if np.ndim(f.x) == 2 else (-1,)  # z shaped like the filter's x
 
@@ -261,10 +263,6 @@ class NonlinearFilter:
 
 def _stock(kf: Any, name: str) -> bool:
     """True when ``kf``'s method ``name`` is filterpy's own (not overridden by a subclass)."""
-    try:
-        from filterpy.kalman import ExtendedKalmanFilter
-    except ImportError:  # pragma: no cover - filterpy is a dependency
-        return False
     return getattr(type(kf), name, None) is getattr(ExtendedKalmanFilter, name)
 
 

@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from .._linalg import FloatArray
+from .._nonlinear_pass import Linearisation, ObservedSteps, PassOutput, log_likelihood
 from ..exceptions import DimensionError
-from ._nonlinear_pass import Linearisation, ObservedSteps, PassOutput, log_likelihood
 
 __all__ = ["BatchEKF", "BatchUKF"]
 
@@ -136,71 +136,76 @@ class BatchUKF:
         """
         m, N, p = z.shape
         n = x0.shape[1]
-        n_sig = 2 * n + 1
-        Wm = self.Wm
-        Wc = self.Wc[None, :, None]
+        record = _PassRecord.empty(m, N, n, p, linearise)
         x, P = np.array(x0, dtype=np.float64), np.array(P0, dtype=np.float64)
-        e = np.full((m, N, p), np.nan)
-        S_all = np.full((m, N, p, p), np.nan)
-        states = np.empty((m, N, n))
-        lin = _LinearisationLog(m, N, n, p) if linearise else None
-        broken = np.zeros(m, dtype=bool)
-        X = np.empty((m, n_sig, n))
-        hx_call = f"an ({m * n_sig}, {n}) array of sigma points"
-        fx_call = f"an ({m * n_sig}, {n}) array of sigma points and dt"
+        X = np.empty((m, 2 * n + 1, n))
         with np.errstate(all="ignore"):
             for k in range(-1 if predict_first else 0, N):
                 if k >= 0:
-                    o = steps.index[k]
-                    X, x, P = self._safe_sigmas(x, P, X, broken)
-                    if o.size:
-                        Z = _checked(
-                            self.hx(X.reshape(m * n_sig, n), **self.hx_args),
-                            (m * n_sig, p),
-                            "hx",
-                            hx_call,
-                        ).reshape(m, n_sig, p)
-                        full = o.size == p
-                        if not full:
-                            Z = Z[:, :, o]
-                        zp = Z.swapaxes(1, 2) @ Wm
-                        dZ = Z - zp[:, None, :]
-                        dZw = dZ * Wc
-                        S = dZw.swapaxes(1, 2) @ dZ + (R if full else R[:, o[:, None], o[None, :]])
-                        Pxz = (X - x[:, None, :]).swapaxes(1, 2) @ dZw
-                        Pzx = Pxz.swapaxes(1, 2)
-                        K = _solve(S, Pzx).swapaxes(1, 2)
-                        y = (z[:, k, o] if not full else z[:, k]) - zp
-                        if lin is not None:
-                            lin.update(k, o, Pxz, P, K)
-                        x = x + (K @ y[:, :, None])[:, :, 0]
-                        P = P - K @ Pzx  # K S K^T, as K S = P_xz
-                        if full:
-                            e[:, k] = y
-                            S_all[:, k] = S
-                        else:
-                            e[:, k, o] = y
-                            S_all[:, k, o[:, None], o[None, :]] = S
-                    states[:, k] = x
+                    X, x, P = self._safe_sigmas(x, P, X, record.broken)
+                    if steps.index[k].size:
+                        x, P = self._update(z[:, k], steps.index[k], X, x, P, R, record, k)
+                    record.states[:, k] = x
                     if k == N - 1:
                         break
-                X, x, P = self._safe_sigmas(x, P, X, broken)
-                Xf = _checked(
-                    self.fx(X.reshape(m * n_sig, n), self.dt, **self.fx_args),
-                    (m * n_sig, n),
-                    "fx",
-                    fx_call,
-                ).reshape(m, n_sig, n)
-                x_new = Xf.swapaxes(1, 2) @ Wm
-                dXf = Xf - x_new[:, None, :]
-                dXw = (dXf * Wc).swapaxes(1, 2)
-                if lin is not None and k >= 0:
-                    lin.predict(k, dXw @ (X - x[:, None, :]), P)
-                P = dXw @ dXf + Q
-                x = x_new
-        loglik = log_likelihood(e, S_all, steps)
-        loglik[broken] = -np.inf
-        return PassOutput(loglik, e, S_all, states, None if lin is None else lin.result())
+                X, x, P = self._safe_sigmas(x, P, X, record.broken)
+                x, P = self._predict(X, x, P, Q, record.lin if k >= 0 else None, k)
+        return record.output(steps)
+
+    def _update(
+        self,
+        zk: FloatArray,
+        o: np.ndarray,
+        X: FloatArray,
+        x: FloatArray,
+        P: FloatArray,
+        R: FloatArray,
+        record: _PassRecord,
+        k: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The unscented update with the observed outputs ``o`` of step ``k``."""
+        m, n_sig, n = X.shape
+        p = zk.shape[1]
+        call = f"an ({m * n_sig}, {n}) array of sigma points"
+        Z = _checked(self.hx(X.reshape(m * n_sig, n), **self.hx_args), (m * n_sig, p), "hx", call)
+        Z = Z.reshape(m, n_sig, p)
+        full = o.size == p
+        if not full:
+            Z = Z[:, :, o]
+        zp = Z.swapaxes(1, 2) @ self.Wm
+        dZ = Z - zp[:, None, :]
+        dZw = dZ * self.Wc[None, :, None]
+        S = dZw.swapaxes(1, 2) @ dZ + (R if full else R[:, o[:, None], o[None, :]])
+        Pxz = (X - x[:, None, :]).swapaxes(1, 2) @ dZw
+        Pzx = Pxz.swapaxes(1, 2)
+        K = _solve(S, Pzx).swapaxes(1, 2)
+        y = (zk if full else zk[:, o]) - zp
+        if record.lin is not None:
+            record.lin.update(k, o, Pxz, P, K)
+        record.innovation(k, o, y, S)
+        return x + (K @ y[:, :, None])[:, :, 0], P - K @ Pzx  # K S K^T, as K S = P_xz
+
+    def _predict(
+        self,
+        X: FloatArray,
+        x: FloatArray,
+        P: FloatArray,
+        Q: FloatArray,
+        lin: _LinearisationLog | None,
+        k: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The unscented predict through ``fx`` from the sigma points ``X`` of ``x``, ``P``."""
+        m, n_sig, n = X.shape
+        call = f"an ({m * n_sig}, {n}) array of sigma points and dt"
+        Xf = _checked(
+            self.fx(X.reshape(m * n_sig, n), self.dt, **self.fx_args), (m * n_sig, n), "fx", call
+        ).reshape(m, n_sig, n)
+        x_new = Xf.swapaxes(1, 2) @ self.Wm
+        dXf = Xf - x_new[:, None, :]
+        dXw = (dXf * self.Wc[None, :, None]).swapaxes(1, 2)
+        if lin is not None:
+            lin.predict(k, dXw @ (X - x[:, None, :]), P)
+        return x_new, dXw @ dXf + Q
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,52 +233,92 @@ class BatchEKF:
         """One pass, as :meth:`BatchUKF.run` (``u``: ``(N, dim_u)`` controls for ``B``)."""
         m, N, p = z.shape
         n = x0.shape[1]
-        F, eye = self.F, np.eye(n)
+        F = self.F
         x, P = np.array(x0, dtype=np.float64), np.array(P0, dtype=np.float64)
-        e = np.full((m, N, p), np.nan)
-        S_all = np.full((m, N, p, p), np.nan)
-        states = np.empty((m, N, n))
-        lin = _LinearisationLog(m, N, n, p) if linearise else None
+        record = _PassRecord.empty(m, N, n, p, linearise)
         drive = None if u is None or self.B is None else u @ self.B.T
-        call = f"an ({m}, {n}) array of states"
         with np.errstate(all="ignore"):
             for k in range(-1 if predict_first else 0, N):
                 if k >= 0:
-                    o = steps.index[k]
-                    if o.size:
-                        H = _checked(self.HJacobian(x), (m, p, n), "HJacobian", call)
-                        hz = _checked(self.Hx(x), (m, p), "Hx", call)
-                        full = o.size == p
-                        if not full:
-                            H, hz = H[:, o], hz[:, o]
-                        R_o = R if full else R[:, o[:, None], o[None, :]]
-                        PHt = P @ H.swapaxes(1, 2)
-                        S = H @ PHt + R_o
-                        K = _solve(S, PHt.swapaxes(1, 2)).swapaxes(1, 2)
-                        y = (z[:, k] if full else z[:, k, o]) - hz
-                        if lin is not None:
-                            lin.H[:, k, o] = H
-                            lin.gains[:, k, :, o] = K.transpose(2, 0, 1)  # advanced indices lead
-                        x = x + (K @ y[:, :, None])[:, :, 0]
-                        IKH = eye - K @ H
-                        P = IKH @ P @ IKH.swapaxes(1, 2) + K @ R_o @ K.swapaxes(1, 2)
-                        if full:
-                            e[:, k] = y
-                            S_all[:, k] = S
-                        else:
-                            e[:, k, o] = y
-                            S_all[:, k, o[:, None], o[None, :]] = S
-                    states[:, k] = x
-                    if lin is not None:
-                        lin.F[:, k] = F
+                    if steps.index[k].size:
+                        x, P = self._update(z[:, k], steps.index[k], x, P, R, record, k)
+                    record.states[:, k] = x
+                    if record.lin is not None:
+                        record.lin.F[:, k] = F
                     if k == N - 1:
                         break
-                x = x @ F.T
-                if drive is not None and k >= 0:
-                    x = x + drive[k]
+                x = x @ F.T if drive is None or k < 0 else x @ F.T + drive[k]
                 P = F @ P @ F.T + Q
-        loglik = log_likelihood(e, S_all, steps)
-        return PassOutput(loglik, e, S_all, states, None if lin is None else lin.result())
+        return record.output(steps)
+
+    def _update(
+        self,
+        zk: FloatArray,
+        o: np.ndarray,
+        x: FloatArray,
+        P: FloatArray,
+        R: FloatArray,
+        record: _PassRecord,
+        k: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The EKF update (Joseph form) with the observed outputs ``o`` of step ``k``."""
+        m, n = x.shape
+        p = zk.shape[1]
+        call = f"an ({m}, {n}) array of states"
+        H = _checked(self.HJacobian(x), (m, p, n), "HJacobian", call)
+        hz = _checked(self.Hx(x), (m, p), "Hx", call)
+        full = o.size == p
+        if not full:
+            H, hz = H[:, o], hz[:, o]
+        R_o = R if full else R[:, o[:, None], o[None, :]]
+        PHt = P @ H.swapaxes(1, 2)
+        S = H @ PHt + R_o
+        K = _solve(S, PHt.swapaxes(1, 2)).swapaxes(1, 2)
+        y = (zk if full else zk[:, o]) - hz
+        if record.lin is not None:
+            record.lin.H[:, k, o] = H
+            record.lin.gains[:, k, :, o] = K.transpose(2, 0, 1)  # advanced indices lead
+        record.innovation(k, o, y, S)
+        IKH = np.eye(n) - K @ H
+        P = IKH @ P @ IKH.swapaxes(1, 2) + K @ R_o @ K.swapaxes(1, 2)
+        return x + (K @ y[:, :, None])[:, :, 0], P
+
+
+@dataclass(eq=False)
+class _PassRecord:
+    """What a batched pass keeps: innovations, their covariances, the updated states, the
+    sets that broke down (likelihood ``-inf``) and, on request, the linearisation."""
+
+    e: FloatArray
+    S: FloatArray
+    states: FloatArray
+    broken: np.ndarray
+    lin: _LinearisationLog | None
+
+    @classmethod
+    def empty(cls, m: int, N: int, n: int, p: int, linearise: bool) -> _PassRecord:
+        return cls(
+            np.full((m, N, p), np.nan),
+            np.full((m, N, p, p), np.nan),
+            np.empty((m, N, n)),
+            np.zeros(m, dtype=bool),
+            _LinearisationLog(m, N, n, p) if linearise else None,
+        )
+
+    def innovation(self, k: int, o: np.ndarray, y: FloatArray, S: FloatArray) -> None:
+        """Step ``k``'s innovation of the observed outputs ``o`` and its covariance."""
+        if o.size == self.e.shape[2]:
+            self.e[:, k] = y
+            self.S[:, k] = S
+        else:
+            self.e[:, k, o] = y
+            self.S[:, k, o[:, None], o[None, :]] = S
+
+    def output(self, steps: ObservedSteps) -> PassOutput:
+        loglik = log_likelihood(self.e, self.S, steps)
+        loglik[self.broken] = -np.inf
+        lin = None if self.lin is None else self.lin.result()
+        return PassOutput(loglik, self.e, self.S, self.states, lin)
 
 
 class _LinearisationLog:

@@ -7,10 +7,10 @@ import numpy as np
 import scipy.stats
 
 from .._linalg import FloatArray
+from .._nonlinear_pass import ObservedSteps, PassOutput
 from .._tuning import TEST_LEVEL
 from ..diagnostics import WhitenessReport, whiteness
 from ..exceptions import NoiseCovError
-from ._nonlinear_pass import ObservedSteps, PassOutput
 
 __all__ = ["diagnose", "failed_tests", "standardised"]
 

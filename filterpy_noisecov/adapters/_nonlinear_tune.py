@@ -17,6 +17,7 @@ import numpy as np
 
 from .._linalg import FloatArray
 from .._model import CovarianceStructure, NoiseStructure, StructureSpec
+from .._nonlinear_pass import ObservedSteps, PassOutput
 from .._nonlinear_result import NonlinearMLEEstimate, NonlinearTuningReport
 from .._result import IdentifiabilityReport
 from .._threads import blas_limited
@@ -42,9 +43,9 @@ from ..exceptions import (
     ModelError,
     TuningWarning,
 )
+from ._logs import as_measurement_log, start_of_log
 from ._nonlinear import NonlinearFilter, read_nonlinear_filter, tuned_copy
 from ._nonlinear_checks import diagnose, failed_tests
-from ._nonlinear_pass import ObservedSteps, PassOutput
 
 __all__ = ["estimate_nonlinear", "tune_nonlinear"]
 
@@ -74,8 +75,6 @@ def _noise_input(Q: FloatArray, q_structure: Any) -> tuple[FloatArray, Structure
 
 def _measurements(zs: Any, p: int) -> FloatArray:
     """``(n_runs, N, p)``: one log (array, list, Saver) or a stack of logs."""
-    from .filterpy import as_measurement_log
-
     if isinstance(zs, np.ndarray) and zs.dtype != object and zs.ndim == 3 and zs.shape[2] == p:
         if zs.shape[1] == p and zs.shape[2] == 1:  # (N, p, 1) columns of one log
             return as_measurement_log(zs, p)[None]
@@ -94,8 +93,6 @@ def _measurements(zs: Any, p: int) -> FloatArray:
 
 
 def _controls(nl: NonlinearFilter, us: Any, n_steps: int) -> FloatArray | None:
-    from .filterpy import as_measurement_log
-
     raw = getattr(nl.filter, "B", None)
     B = np.asarray(0.0 if raw is None else raw, dtype=np.float64)
     has_b = B.ndim == 2 and bool(np.any(B))
@@ -120,9 +117,7 @@ def _controls(nl: NonlinearFilter, us: Any, n_steps: int) -> FloatArray | None:
 
 
 def _start_state(kf: Any, zs: Any, n: int) -> tuple[FloatArray, FloatArray]:
-    from .filterpy import _start_of_log
-
-    x0, P0 = _start_of_log(kf, zs)
+    x0, P0 = start_of_log(kf, zs)
     if x0.shape != (n,) or P0.shape != (n, n):
         raise DimensionError(f"kf.x and kf.P must have {n} and ({n}, {n}) entries.")
     if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(P0))):

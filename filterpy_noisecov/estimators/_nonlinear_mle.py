@@ -40,9 +40,9 @@ import numpy as np
 
 from .._linalg import FloatArray
 from .._model import ResolvedStructure
+from .._nonlinear_pass import ObservedSteps, PassOutput
 from .._parametrisation import MatrixParametrisation
 from .._result import BoolArray, IdentifiabilityReport
-from ..adapters._nonlinear_pass import ObservedSteps, PassOutput
 from .mle import _log_coordinates, _log_parametrisation
 
 __all__ = [

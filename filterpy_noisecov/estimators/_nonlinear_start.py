@@ -23,7 +23,7 @@ import numpy as np
 
 from .._linalg import FloatArray
 from .._model import LinearModel, ResolvedStructure
-from ..adapters._nonlinear_pass import Linearisation, PassOutput
+from .._nonlinear_pass import Linearisation, PassOutput
 from ..exceptions import ModelError, NoiseCovError
 from ._cm_gaps import cm_from_gapped_innovations
 from ._design import DEFAULT_RANK_RTOL, default_n_lags
@@ -105,32 +105,7 @@ def starting_point(
     candidates: list[tuple[str, Any]] = [("filter", _one(out_f.log_likelihood))]
     if start == "filter":
         return theta_f, out_f, ["filter"] * runs, candidates, notes
-    # Two rounds of CM: the first on the guess's linearisation (a poor gain makes it noisy),
-    # the second on the linearisation of the first round's estimate.
-    theta_c, cm_ok, failures = _cm_round(problem, out_f, theta_f, Qw0, R0)
-    ll_c = np.full(runs, np.nan)
-    out_c = None
-    if np.any(cm_ok):
-        out_1 = passes(*_filter_noise(problem, theta_c[cm_ok]), every[cm_ok], True)
-        problem.n_passes += 1 if problem.batched else int(cm_ok.sum())
-        problem.n_evaluations += int(cm_ok.sum())
-        ll_c[cm_ok] = out_1.log_likelihood
-        theta_2, ok_2, _ = _cm_round(problem, out_1, theta_c[cm_ok], Qw0, R0)
-        if np.any(ok_2):
-            rows = every[cm_ok][ok_2]
-            out_2 = problem.evaluate(theta_2[ok_2], rows)
-            better = out_2.log_likelihood > ll_c[rows]
-            theta_c[rows[better]] = theta_2[ok_2][better]
-            ll_c[rows[better]] = out_2.log_likelihood[better]
-            out_c = _merge(
-                _strip(out_1),
-                out_2,
-                np.isin(np.arange(out_1.log_likelihood.size), np.flatnonzero(ok_2)[better]),
-                np.cumsum(ok_2) - 1,
-                np.arange(out_1.log_likelihood.size),
-            )
-        else:
-            out_c = _strip(out_1)
+    theta_c, cm_ok, ll_c, out_c, failures = _cm_start(problem, out_f, theta_f, Qw0, R0, passes)
     if failures:
         notes.append(
             f"the correlation-method start failed in {len(failures)} run(s) ({failures[0]}); "
@@ -142,23 +117,65 @@ def starting_point(
             "start='filter' (the filter's own Q, R)."
         )
     candidates.append(("cm", _one(ll_c)))
-    take_c = cm_ok & (
-        (ll_c > out_f.log_likelihood) | (start == "cm") | ~np.isfinite(out_f.log_likelihood)
-    )
+    take_c = _takes_cm(name, start, cm_ok, ll_c, out_f.log_likelihood)
+    theta = np.where(take_c[:, None], theta_c, theta_f)
+    first = out_f
+    if out_c is not None and np.any(take_c):
+        first = _merge(out_f, out_c, take_c, np.cumsum(cm_ok) - 1, np.arange(runs))
+    labels = ["cm" if t else "filter" for t in take_c]
+    return theta, first, labels, candidates, notes
+
+
+def _cm_start(
+    problem: NonlinearProblem,
+    out_f: PassOutput,
+    theta_f: FloatArray,
+    Qw0: FloatArray,
+    R0: FloatArray,
+    passes: Callable[..., PassOutput],
+) -> tuple[FloatArray, np.ndarray, FloatArray, PassOutput | None, list[str]]:
+    """The CM start of every run: ``theta``, where it worked, its likelihood, its pass (of
+    the runs where it worked) and the failures.
+
+    Two rounds: the first on the guess's linearisation (a poor gain makes it noisy), the
+    second on the linearisation of the first round's estimate, kept where it is better.
+    """
+    runs = theta_f.shape[0]
+    every = np.arange(runs)
+    theta_c, cm_ok, failures = _cm_round(problem, out_f, theta_f, Qw0, R0)
+    ll_c = np.full(runs, np.nan)
+    if not np.any(cm_ok):
+        return theta_c, cm_ok, ll_c, None, failures
+    out_1 = passes(*_filter_noise(problem, theta_c[cm_ok]), every[cm_ok], True)
+    problem.n_passes += 1 if problem.batched else int(cm_ok.sum())
+    problem.n_evaluations += int(cm_ok.sum())
+    ll_c[cm_ok] = out_1.log_likelihood
+    theta_2, ok_2, _ = _cm_round(problem, out_1, theta_c[cm_ok], Qw0, R0)
+    if not np.any(ok_2):
+        return theta_c, cm_ok, ll_c, _strip(out_1), failures
+    rows = every[cm_ok][ok_2]
+    out_2 = problem.evaluate(theta_2[ok_2], rows)
+    better = out_2.log_likelihood > ll_c[rows]
+    theta_c[rows[better]] = theta_2[ok_2][better]
+    ll_c[rows[better]] = out_2.log_likelihood[better]
+    taken = np.isin(np.arange(out_1.log_likelihood.size), np.flatnonzero(ok_2)[better])
+    positions = np.cumsum(ok_2) - 1
+    out_c = _merge(_strip(out_1), out_2, taken, positions, np.arange(out_1.log_likelihood.size))
+    return theta_c, cm_ok, ll_c, out_c, failures
+
+
+def _takes_cm(
+    name: str, start: str, cm_ok: np.ndarray, ll_c: FloatArray, ll_f: FloatArray
+) -> np.ndarray:
+    """Per run: start from CM (better likelihood, asked for, or the guess breaks down)."""
+    take_c = cm_ok & ((ll_c > ll_f) | (start == "cm") | ~np.isfinite(ll_f))
     take_c &= np.isfinite(np.where(cm_ok, ll_c, -np.inf))
-    if not np.all(np.isfinite(np.where(take_c, ll_c, out_f.log_likelihood))):
+    if not np.all(np.isfinite(np.where(take_c, ll_c, ll_f))):
         raise ModelError(
             f"the {name} breaks down on the log with its own Q and R and with the "
             "correlation method's start; give the filter Q and R of the right size."
         )
-    theta = np.where(take_c[:, None], theta_c, theta_f)
-    first = out_f
-    if out_c is not None and np.any(take_c):
-        index = np.arange(runs)
-        pos = np.cumsum(cm_ok) - 1
-        first = _merge(out_f, out_c, take_c, pos, index)
-    labels = ["cm" if t else "filter" for t in take_c]
-    return theta, first, labels, candidates, notes
+    return take_c
 
 
 def _filter_noise(problem: NonlinearProblem, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -183,7 +200,8 @@ def _cm_round(
     it failed), which succeeded, and the failures. A zero variance of the (PSD-constrained)
     CM answer is lifted to a thousandth of the guess's (a logarithm has no zero)."""
     lin = out.linearisation
-    assert lin is not None
+    if lin is None:  # the passes of a CM round are run with linearise=True
+        raise ValueError("the correlation-method start needs the pass's linearisation")
     theta = theta.copy()
     ok = np.zeros(theta.shape[0], dtype=bool)
     failures: list[str] = []

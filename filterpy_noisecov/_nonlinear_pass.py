@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._linalg import FloatArray
+from ._linalg import FloatArray
 
 __all__ = [
     "LOG_2PI",
