@@ -26,6 +26,7 @@ import shutil
 import tempfile
 import time
 import tracemalloc
+import warnings
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -129,7 +130,9 @@ def out_of_core(n_samples: int) -> dict[str, Any]:
     model, Q, R, L = _model()
     base_n = min(n_samples, 2 * 10**7)
     z = np.asarray(simulate(model, Q, R, base_n, rng=4))
-    estimate_cm(model, z[:10_000], filter_gain=L, structure=STRUCTURE)  # warm caches
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a warm-up on a short stretch: its notes are no news
+        estimate_cm(model, z[:10_000], filter_gain=L, structure=STRUCTURE)
     t0 = time.perf_counter()
     estimate_cm(model, z, filter_gain=L, structure=STRUCTURE)
     in_memory = base_n / (time.perf_counter() - t0)
@@ -157,8 +160,10 @@ def out_of_core(n_samples: int) -> dict[str, Any]:
         tracemalloc.stop()
         rows["npy streamed"] = _row(seconds, n_samples, in_memory, peak, anon)
         rows["estimate vs truth (SE)"] = _z_scores(est, Q, R)
-        timed = partial(_timed_estimate, model, L=L, n=n_samples, base=in_memory)
-        rows["npy on dask (threads)"] = timed(dask_log(path))
+        timed = partial(_timed_estimate, model, L=L, base=in_memory)
+        tenth = n_samples // 10  # first: resident memory must not grow with the log
+        rows["npy on dask (threads), first tenth"] = timed(dask_log(path)[:tenth], n=tenth)
+        rows["npy on dask (threads)"] = timed(dask_log(path), n=n_samples)
         mapped = np.load(path, mmap_mode="r")
         store = folder / "log.zarr"
         t0 = time.perf_counter()
@@ -167,7 +172,7 @@ def out_of_core(n_samples: int) -> dict[str, Any]:
             target[a : a + 2**22] = mapped[a : a + 2**22]
         rows["write .zarr (s)"] = time.perf_counter() - t0
         del mapped
-        rows["zarr on dask (threads)"] = timed(dask_log(store))
+        rows["zarr on dask (threads)"] = timed(dask_log(store), n=n_samples)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     return rows
@@ -285,7 +290,13 @@ def markdown(result: dict[str, Any]) -> str:
         "| reader | seconds | M samples/s | vs in-memory | heap peak (MiB) | anon RSS (MiB) |",
         "|---|---|---|---|---|---|",
     ]
-    for name in ("npy streamed", "npy on dask (threads)", "zarr on dask (threads)"):
+    readers = (
+        "npy streamed",
+        "npy on dask (threads), first tenth",
+        "npy on dask (threads)",
+        "zarr on dask (threads)",
+    )
+    for name in readers:
         row = ooc[name]
         anon = ", ".join(f"{a:.0f}" for a in row["anon RSS (MiB)"])
         lines.append(

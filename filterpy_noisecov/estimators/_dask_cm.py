@@ -31,6 +31,7 @@ from .._innovations import ObservedPattern
 from .._linalg import FloatArray
 from .._model import LinearModel
 from .._result import CMEstimate
+from .._threads import blas_limited
 from .._validation import data_scale
 from ..exceptions import DataError, DimensionError, ModelError
 from ._cm_checks import check_start
@@ -87,7 +88,7 @@ def _as_log(value: Any, name: str, p: int) -> Any:
         )
     if log.dtype.kind not in "fiub":
         raise DataError(f"{name} has dtype {log.dtype}; measurements are real numbers.")
-    return log.rechunk({1: -1})
+    return log if log.numblocks[1] == 1 else log.rechunk({1: -1})  # no task per log
 
 
 def _aligned_inputs(model: LinearModel, inputs: Any, log: Any, name: str) -> Any:
@@ -109,14 +110,17 @@ def _aligned_inputs(model: LinearModel, inputs: Any, log: Any, name: str) -> Any
     return u.rechunk((log.chunks[0], -1))
 
 
-# --- tasks (plain functions of plain data: they run on any worker) ------------------------
+# --- tasks (plain functions of plain data: they run on any worker; the passes over data
+# hold the BLAS to one thread there too, see _threads) ----------------------------------
 
 
+@blas_limited
 def _end_task(config: _Config, z: Any, u: Any, where: str) -> FloatArray:
     chunk, inputs = checked_chunk(config, z, u, where)
     return zero_start_end(config, chunk, inputs)
 
 
+@blas_limited
 def _segment_task(
     config: _Config,
     z: Any,
@@ -351,6 +355,7 @@ def _rows_of(value: Any, a: int, b: int) -> Any:
     return array[a:b] if np.ndim(array) >= 2 else array
 
 
+@blas_limited
 def _run_block(
     run: Callable[[LinearModel, Data, Any], CMEstimate],
     model: LinearModel,

@@ -19,6 +19,7 @@ from .._arguments import as_initial_state
 from .._linalg import FloatArray
 from .._model import LinearModel
 from .._result import CMEstimate
+from .._threads import blas_limited
 from .._validation import as_time_series, root_mean_square
 from ..exceptions import DataError, DimensionError, ModelError
 from ._cm_checks import check_start
@@ -135,6 +136,7 @@ def _listed(value: Any, name: str, n: int) -> list[Any]:
     )
 
 
+@blas_limited  # a worker's BLAS threads would contend with the other workers
 def _group_task(
     config: _Config,
     logs: list[Any],
