@@ -45,7 +45,10 @@ def estimate(
         logs of any lengths is a fleet, pooled into one estimate
         (``method="cm"`` only; the list form decides, not the lengths: stack
         equal-length logs into an array for per-run estimates); CM's
-        ``per_log=True`` adds each log's own estimate.
+        ``per_log=True`` adds each log's own estimate. For CM, ``dask.array``
+        logs (or lists of them) run as a task graph on the active Dask
+        scheduler, a long log in parallel chunks, exactly (see the docs page
+        "Fleets, long logs and Dask" and :func:`dask_log`).
     method : {"cm", "threeom", "ekf"}
         ``"cm"``: correlation method / autocovariance least squares
         (:func:`estimate_cm`), with a given filter gain, the steady-state gain

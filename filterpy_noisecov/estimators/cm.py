@@ -521,7 +521,10 @@ def estimate_cm(
         so a list of equal-length logs is pooled too (``np.stack(logs)`` for
         per-run estimates); ``per_log=True`` adds each log's own estimate.
         The default burn-in of a fleet is each log's default, the lags the
-        largest default of its logs.
+        largest default of its logs. A ``dask.array`` (or a list with some)
+        runs as a task graph on the active Dask scheduler: a log chunked along
+        time is filtered chunk by chunk in parallel, exactly (the default lags
+        are then ``default_n_lags(model)``: the gap pattern is not read first).
     inputs : (N, m) or (n_runs, N, m) array_like, optional
         Known inputs (required when the model has ``B``/``D``); for a fleet a
         list with one ``(N_i, m)`` entry per log.
