@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from ._linalg import FloatArray
-from ._result import IdentifiabilityReport, MLEEstimate, freeze_arrays, jsonable
+from ._result import IdentifiabilityReport, MLEEstimate, fields_dict, freeze_arrays
 from .diagnostics import WhitenessReport, plot_autocorrelation
 
 __all__ = ["NonlinearMLEEstimate", "NonlinearTuningReport"]
@@ -151,11 +151,7 @@ class NonlinearTuningReport:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dictionary."""
-        data: dict[str, Any] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
-        return dict(jsonable(data))
+        return fields_dict(self)
 
     def plot_autocorrelation(self, path: str | None = None) -> Any:
         """Figure of the standardised innovations' autocorrelation before and after."""

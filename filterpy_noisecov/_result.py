@@ -20,11 +20,21 @@ __all__ = [
     "NoiseCovEstimate",
     "ThreeOMEstimate",
     "Trajectory",
+    "fields_dict",
     "freeze_arrays",
     "jsonable",
 ]
 
 BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
+
+
+def fields_dict(record: Any) -> dict[str, Any]:
+    """JSON-safe dictionary of a dataclass's fields (a field with ``to_dict`` gives its own)."""
+    data: dict[str, Any] = {}
+    for f in fields(record):
+        value = getattr(record, f.name)
+        data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
+    return dict(jsonable(data))
 
 
 def jsonable(value: Any) -> Any:

@@ -11,7 +11,7 @@ becomes a :class:`~filterpy_noisecov.TuningWarning` with the figures.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -24,7 +24,7 @@ from ._gain import SteadyStateGain, UsableFilter, burn_in_for, usable_filter
 from ._innovations import filtered_innovations
 from ._linalg import FloatArray
 from ._model import LinearModel
-from ._result import NoiseCovEstimate, freeze_arrays, jsonable
+from ._result import NoiseCovEstimate, fields_dict, freeze_arrays
 from ._uncertainty import WEAK_K_SIGMA, weak_directions
 from ._warnings import warn
 from .diagnostics import WhitenessReport, plot_autocorrelation, whiteness
@@ -136,11 +136,7 @@ class TuningReport:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dictionary."""
-        data: dict[str, Any] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            data[f.name] = value.to_dict() if hasattr(value, "to_dict") else value
-        return dict(jsonable(data))
+        return fields_dict(self)
 
     def plot_autocorrelation(self, path: str | None = None) -> Any:
         """Figure of the innovation autocorrelation before and after tuning."""
