@@ -31,7 +31,7 @@ from filterpy_noisecov._validation import (
     check_informative,
 )
 from filterpy_noisecov.adapters.control import model_from_statespace
-from filterpy_noisecov.adapters.filterpy import _start_of_log, as_measurement_log
+from filterpy_noisecov.adapters._logs import as_measurement_log, start_of_log
 from filterpy_noisecov.cli import main
 from filterpy_noisecov.diagnostics import whiteness
 from filterpy_noisecov.estimators._registry import Estimator, Options, register, unregister
@@ -288,13 +288,13 @@ def test_the_start_of_a_saver_whose_first_steps_are_missing():
     gaps[:3] = True
     kf = _scalar_filter(P0=4.0, x0=1.5)
     saver = _saver_of_run(kf, z, gaps, save_current=True)  # record 0: before any predict
-    x0, P0 = _start_of_log(kf, saver)
+    x0, P0 = start_of_log(kf, saver)
     np.testing.assert_array_equal(x0, [1.5])  # the prior of record 0: the filter as it started
     np.testing.assert_array_equal(P0, [[4.0]])
     log = as_measurement_log(saver, 1)
     assert log.shape == (31, 1) and np.isnan(log[:4, 0]).all() and not np.isnan(log[4:]).any()
     later = _saver_of_run(kf, z, gaps)  # without save_current: the first prior is predicted
-    x0, P0 = _start_of_log(kf, later)
+    x0, P0 = start_of_log(kf, later)
     np.testing.assert_allclose([x0[0], P0[0, 0]], [0.9 * 1.5, 0.81 * 4.0 + 1.0])
 
 
