@@ -30,8 +30,8 @@ from filterpy_noisecov._validation import (
     batch_size,
     check_informative,
 )
-from filterpy_noisecov.adapters.control import model_from_statespace
 from filterpy_noisecov.adapters._logs import as_measurement_log, start_of_log
+from filterpy_noisecov.adapters.control import model_from_statespace
 from filterpy_noisecov.cli import main
 from filterpy_noisecov.diagnostics import whiteness
 from filterpy_noisecov.estimators._registry import Estimator, Options, register, unregister
