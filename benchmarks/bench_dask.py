@@ -82,7 +82,7 @@ def equality(n_samples: int) -> dict[str, float]:
     out = {"dask threads, 31 random chunks": _relative(estimate(model, dz, **kw), want)}
     with (
         distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
         ) as cluster,
         distributed.Client(cluster),
     ):
@@ -235,7 +235,7 @@ def fleet(n_logs: int, shortest: int, longest: int) -> dict[str, Any]:
     for workers in sorted({1, cores}):
         with (
             distributed.LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0"
             ) as cluster,
             distributed.Client(cluster) as client,
         ):

@@ -180,7 +180,7 @@ def test_local_cluster_with_two_workers_equals_in_memory():
     want_fleet = estimate(MODEL, logs, **GUESS, per_log=True)
     with (
         distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
         ) as cluster,
         distributed.Client(cluster) as client,
     ):
