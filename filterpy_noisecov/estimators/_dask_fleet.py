@@ -19,9 +19,8 @@ from .._arguments import as_initial_state
 from .._linalg import FloatArray
 from .._model import LinearModel
 from .._result import CMEstimate
-from .._threads import blas_limited
 from .._validation import as_time_series, root_mean_square
-from ..exceptions import DataError, DimensionError, ModelError
+from ..exceptions import DataError, ModelError
 from ._cm_checks import check_start
 from ._dask_cm import (
     HEAD_ROWS,
@@ -36,7 +35,7 @@ from ._dask_cm import (
     _tree,
     is_dask_array,
 )
-from ._fleet import burn_ins, pooled_estimate
+from ._fleet import burn_ins, per_log_entries, pooled_estimate
 from ._memo import default_lags
 from ._registry import Data
 from ._statistics import CMStatistics
@@ -70,8 +69,8 @@ class DaskFleet:
         entries = [data.measurements] if single else list(data.measurements)  # type: ignore[arg-type]
         n, p = len(entries), model.n_outputs
         names = _names(n, single)
-        x0s = [data.x0] if single else _listed(data.x0, "x0", n)
-        us = [data.inputs] if single else _listed(data.inputs, "inputs", n)
+        x0s = [data.x0] if single else per_log_entries(data.x0, "x0", n)
+        us = [data.inputs] if single else per_log_entries(data.inputs, "inputs", n)
         logs = [_as_log(z, name, p) for z, name in zip(entries, names, strict=True)]
         for z, name in zip(logs, names, strict=True):
             if z.shape[0] == 0:
@@ -125,18 +124,6 @@ def _names(n: int, single: bool) -> list[str]:
     return ["measurements"] if single else [f"measurements[{i}]" for i in range(n)]
 
 
-def _listed(value: Any, name: str, n: int) -> list[Any]:
-    if value is None:
-        return [None] * n
-    if isinstance(value, (list, tuple)) and len(value) == n:
-        return list(value)
-    raise DimensionError(
-        f"{name} for a list of {n} logs must be a list with one entry per log (or None), "
-        f"got {type(value).__name__}; e.g. {name}=[{name}_0, {name}_1, ...]."
-    )
-
-
-@blas_limited  # a worker's BLAS threads would contend with the other workers
 def _group_task(
     config: _Config,
     logs: list[Any],

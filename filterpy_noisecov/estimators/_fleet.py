@@ -31,7 +31,15 @@ from ._memo import default_lags, gain_facts
 from ._registry import Data
 from ._statistics import CMStatistics
 
-__all__ = ["Fleet", "FleetPass", "burn_ins", "fleet_error", "is_fleet", "pooled_estimate"]
+__all__ = [
+    "Fleet",
+    "FleetPass",
+    "burn_ins",
+    "fleet_error",
+    "is_fleet",
+    "per_log_entries",
+    "pooled_estimate",
+]
 
 #: A default burn-in that leaves more than this share of the start-up transient warns.
 BURN_IN_WARN = 0.1
@@ -63,7 +71,7 @@ def fleet_error(method: str) -> ModelError:
     )
 
 
-def _per_log(value: ArrayLike | None, name: str, n_logs: int) -> tuple[Any, ...]:
+def per_log_entries(value: ArrayLike | None, name: str, n_logs: int) -> tuple[Any, ...]:
     """One entry per log of a fleet's ``x0`` or ``inputs`` (None: None for every log)."""
     if value is None:
         return (None,) * n_logs
@@ -100,7 +108,10 @@ class Fleet:
         model.require_time_invariant("a list of logs (a pooled fleet)")
         entries: Sequence[ArrayLike] = data.measurements  # type: ignore[assignment]
         n_logs, p = len(entries), model.n_outputs
-        x0s, us = _per_log(data.x0, "x0", n_logs), _per_log(data.inputs, "inputs", n_logs)
+        x0s, us = (
+            per_log_entries(data.x0, "x0", n_logs),
+            per_log_entries(data.inputs, "inputs", n_logs),
+        )
         logs, inputs, starts = [], [], []
         for i, (entry, u_i, x0_i) in enumerate(zip(entries, us, x0s, strict=True)):
             name = f"measurements[{i}]"
