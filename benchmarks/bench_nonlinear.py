@@ -38,19 +38,11 @@ from filterpy_noisecov import (
 )
 from filterpy_noisecov._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.adapters._nonlinear import read_nonlinear_filter
+from filterpy_noisecov.examples import pendulum_fx, pendulum_hx, radar_hx, radar_jacobian
 from filterpy_noisecov.exceptions import NoiseCovWarning
 
-DT, OMEGA2, DAMPING = 0.05, 9.81, 0.02
+DT = 0.05
 Q_PEND, R_PEND = 2e-3, 4e-3
-
-
-def pendulum_fx(x: np.ndarray, dt: float) -> np.ndarray:
-    rate = (1.0 - DAMPING * dt) * x[..., 1] - dt * OMEGA2 * np.sin(x[..., 0])
-    return np.stack([x[..., 0] + dt * rate, rate], axis=-1)
-
-
-def pendulum_hx(x: np.ndarray) -> np.ndarray:
-    return x[..., :1]
 
 
 def pendulum(n_steps: int, rng: np.random.Generator) -> tuple[Any, np.ndarray, dict[str, Any]]:
@@ -68,22 +60,6 @@ def pendulum(n_steps: int, rng: np.random.Generator) -> tuple[Any, np.ndarray, d
 
 F_CV = np.kron(np.eye(2), np.array([[1.0, 1.0], [0.0, 1.0]]))
 VAR, R_RANGE, R_BEARING = 0.01, 25.0, 1e-4
-
-
-def radar_hx(x: np.ndarray) -> np.ndarray:
-    X = np.reshape(x, (-1, 4))
-    out = np.stack([np.hypot(X[:, 0], X[:, 2]), np.arctan2(X[:, 2], X[:, 0])], axis=-1)
-    return out if np.ndim(x) == 2 and np.shape(x)[1] == 4 else out[0]
-
-
-def radar_jacobian(x: np.ndarray) -> np.ndarray:
-    X = np.reshape(x, (-1, 4))
-    px, py = X[:, 0], X[:, 2]
-    r2 = px**2 + py**2
-    J = np.zeros((X.shape[0], 2, 4))
-    J[:, 0, 0], J[:, 0, 2] = px / np.sqrt(r2), py / np.sqrt(r2)
-    J[:, 1, 0], J[:, 1, 2] = -py / r2, px / r2
-    return J if np.ndim(x) == 2 and np.shape(x)[1] == 4 else J[0]
 
 
 def radar(n_steps: int, rng: np.random.Generator) -> tuple[Any, np.ndarray, dict[str, Any]]:

@@ -8,6 +8,11 @@ comparison", SYSID 2009::
     x[0] ~ N(20, 0.1),  Q = 0.5,  R = 1,  10^4 Monte Carlo runs.
 
 :func:`nile` is a real series: the annual flow of the Nile, 1871-1970.
+
+Two nonlinear models for filterpy's UKF and EKF, written for a batch of states (the
+``vectorized=True`` contract of nonlinear tuning) and for one state alike: a damped
+pendulum seen by an angle sensor (:func:`pendulum_fx`, :func:`pendulum_hx`) and the
+range and bearing of a target in the plane (:func:`radar_hx`, :func:`radar_jacobian`).
 """
 
 from __future__ import annotations
@@ -21,7 +26,23 @@ import numpy as np
 from ._linalg import FloatArray
 from ._model import LinearModel
 
-__all__ = ["PAPER_TABLE", "SeedExample", "nile", "seed_example"]
+__all__ = [
+    "PAPER_TABLE",
+    "PENDULUM_DAMPING",
+    "PENDULUM_OMEGA2",
+    "SeedExample",
+    "nile",
+    "pendulum_fx",
+    "pendulum_hx",
+    "radar_hx",
+    "radar_jacobian",
+    "seed_example",
+]
+
+#: ``g / L`` of the example pendulum (1/s^2).
+PENDULUM_OMEGA2 = 9.81
+#: Its damping rate (1/s).
+PENDULUM_DAMPING = 0.02
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,3 +138,89 @@ def nile() -> FloatArray:
     (15099, 1469)
     """
     return np.array(_NILE, dtype=np.float64)
+
+
+def pendulum_fx(x: FloatArray, dt: float) -> FloatArray:
+    """One semi-implicit Euler step of a lightly damped pendulum.
+
+    Parameters
+    ----------
+    x : (..., 2) ndarray
+        Angle (rad) and angular rate (rad/s); any leading batch axes.
+    dt : float
+        Step (s).
+
+    Returns
+    -------
+    (..., 2) ndarray
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov.examples import pendulum_fx
+    >>> pendulum_fx(np.array([[0.0, 1.0], [0.1, 0.0]]), 0.05).shape
+    (2, 2)
+    """
+    theta, rate = x[..., 0], x[..., 1]
+    rate = (1.0 - PENDULUM_DAMPING * dt) * rate - dt * PENDULUM_OMEGA2 * np.sin(theta)
+    return np.stack([theta + dt * rate, rate], axis=-1)
+
+
+def pendulum_hx(x: FloatArray) -> FloatArray:
+    """An angle sensor: ``(..., 1)`` from ``(..., 2)`` states.
+
+    Parameters
+    ----------
+    x : (..., 2) ndarray
+
+    Returns
+    -------
+    (..., 1) ndarray
+    """
+    return x[..., :1]
+
+
+def radar_hx(x: FloatArray) -> FloatArray:
+    """Range and bearing of ``(px, vx, py, vy)`` from the origin.
+
+    Parameters
+    ----------
+    x : (m, 4) ndarray, (4,) or filterpy's (4, 1) column
+
+    Returns
+    -------
+    ndarray
+        ``(m, 2)`` for a batch, ``(2,)`` for one state.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from filterpy_noisecov.examples import radar_hx
+    >>> radar_hx(np.array([3.0, 0.0, 4.0, 0.0])).round(4).tolist()
+    [5.0, 0.9273]
+    """
+    X = np.reshape(x, (-1, 4))
+    out = np.stack([np.hypot(X[:, 0], X[:, 2]), np.arctan2(X[:, 2], X[:, 0])], axis=-1)
+    return out if np.ndim(x) == 2 and np.shape(x)[1] == 4 else out[0]
+
+
+def radar_jacobian(x: FloatArray) -> FloatArray:
+    """``d (range, bearing) / d state`` of :func:`radar_hx`.
+
+    Parameters
+    ----------
+    x : (m, 4) ndarray, (4,) or filterpy's (4, 1) column
+
+    Returns
+    -------
+    ndarray
+        ``(m, 2, 4)`` for a batch, ``(2, 4)`` for one state.
+    """
+    X = np.reshape(x, (-1, 4))
+    px, py = X[:, 0], X[:, 2]
+    r2 = px**2 + py**2
+    r = np.sqrt(r2)
+    J = np.zeros((X.shape[0], 2, 4))
+    J[:, 0, 0], J[:, 0, 2] = px / r, py / r
+    J[:, 1, 0], J[:, 1, 2] = -py / r2, px / r2
+    return J if np.ndim(x) == 2 and np.shape(x)[1] == 4 else J[0]

@@ -14,21 +14,9 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from filterpy_noisecov.examples import pendulum_fx, pendulum_hx, radar_hx
+
 DT = 0.05
-OMEGA2 = 9.81  # g / L
-DAMPING = 0.02
-
-
-def pendulum_fx(x: np.ndarray, dt: float) -> np.ndarray:
-    """Semi-implicit Euler step of a lightly damped pendulum (angle, angular rate)."""
-    theta, rate = x[..., 0], x[..., 1]
-    rate = (1.0 - DAMPING * dt) * rate - dt * OMEGA2 * np.sin(theta)
-    return np.stack([theta + dt * rate, rate], axis=-1)
-
-
-def pendulum_hx(x: np.ndarray) -> np.ndarray:
-    """An angle sensor."""
-    return x[..., :1]
 
 
 @dataclass(frozen=True)
@@ -74,27 +62,6 @@ RADAR_DT = 1.0
 F_CV = np.kron(np.eye(2), np.array([[1.0, RADAR_DT], [0.0, 1.0]]))
 
 
-def radar_hx(x: np.ndarray) -> np.ndarray:
-    """Range and bearing of ``(px, vx, py, vy)`` from the origin: ``(m, 2)`` for ``(m, 4)``
-    states, ``(2,)`` for one state or filterpy's ``(4, 1)`` column."""
-    X = np.reshape(x, (-1, 4))
-    out = np.stack([np.hypot(X[:, 0], X[:, 2]), np.arctan2(X[:, 2], X[:, 0])], axis=-1)
-    return out if np.ndim(x) == 2 and np.shape(x)[1] == 4 else out[0]
-
-
-def radar_jacobian(x: np.ndarray) -> np.ndarray:
-    """``d (range, bearing) / d state``: ``(m, 2, 4)`` for a batch, ``(2, 4)`` for one state."""
-    X = np.reshape(x, (-1, 4))
-    px, py = X[:, 0], X[:, 2]
-    r2 = px**2 + py**2
-    r = np.sqrt(r2)
-    J = np.zeros((X.shape[0], 2, 4))
-    J[:, 0, 0], J[:, 0, 2] = px / r, py / r
-    J[:, 1, 0], J[:, 1, 2] = -py / r2, px / r2
-    return J if np.ndim(x) == 2 and np.shape(x)[1] == 4 else J[0]
-
-
-@dataclass(frozen=True)
 class Radar:
     """White-acceleration target (``Q = var * Q_discrete_white_noise`` per axis), far enough
     in the first quadrant that its bearing never wraps at +-pi over a log, and a

@@ -23,16 +23,10 @@ from filterpy_noisecov import (
 )
 from filterpy_noisecov._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.adapters._nonlinear import read_nonlinear_filter
+from filterpy_noisecov.examples import pendulum_fx, pendulum_hx, radar_hx, radar_jacobian
 from filterpy_noisecov.exceptions import DimensionError, ModelError
 
-from .nonlinear_systems import (
-    Pendulum,
-    Radar,
-    pendulum_fx,
-    pendulum_hx,
-    radar_hx,
-    radar_jacobian,
-)
+from .nonlinear_systems import Pendulum, Radar
 
 PENDULUM = Pendulum()
 RADAR = Radar()

@@ -21,8 +21,9 @@ import numpy as np
 from filterpy_noisecov import estimate_nonlinear
 from filterpy_noisecov._nonlinear_pass import ObservedSteps
 from filterpy_noisecov.adapters._nonlinear import read_nonlinear_filter
+from filterpy_noisecov.examples import radar_hx, radar_jacobian
 
-from .nonlinear_systems import Pendulum, Radar, radar_hx, radar_jacobian
+from .nonlinear_systems import Pendulum, Radar
 
 RUNS = 24
 N_STEPS = 1000
