@@ -13,14 +13,19 @@ Every row times the package and a minimal reference side by side in this process
 
 "Busy" rows run the same calls while every core spins in another process (the
 situation of a shared machine or a process pool), with the default BLAS threads
-and with one BLAS thread. The pool row runs 100 logs serially and on a
-``multiprocessing`` pool of one worker per core.
+and with one BLAS thread. The pool rows run 100 logs serially and on a
+``multiprocessing`` pool of one worker per core (each worker warmed by one estimate
+before the timing), with the machine's default allocator and, as a diagnostic, with
+glibc's ``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_`` raised in the workers'
+environment: a fresh process's allocator maps each block of the largest size it has
+seen anew, so every task pays page faults for its arrays (counted per task).
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import resource
 import tempfile
 import time
 import warnings
@@ -245,17 +250,74 @@ def small_problems(n_runs: int, repeats: int) -> dict[str, Any]:
     return rows
 
 
-def _pool_task(args: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> float:
-    """One fleet member: read its log from disk, estimate."""
+def _pool_task(args: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> tuple[float, int]:
+    """One fleet member: read its log from disk, estimate; also the page faults it took."""
     F, H, L, path = args
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     with quiet():
         est = estimate_cm(LinearModel(F, H), np.load(path), filter_gain=L, structure=DIAGONAL)
-    return float(est.theta[0])
+    return float(est.theta[0]), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
 
 
-def process_pool(n_logs: int, n_samples: int) -> dict[str, Any]:
+def _warm_worker(task: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> None:
+    """Pool initializer: each worker's imports and first-call caches, before the timing."""
+    _pool_task(task)
+
+
+#: glibc's allocator settings for the "allocator" row: large blocks from the heap, kept.
+ALLOCATOR_ENVIRONMENT = {"MALLOC_MMAP_THRESHOLD_": str(2**26), "MALLOC_TRIM_THRESHOLD_": str(2**27)}
+
+
+@contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``values`` while spawned workers start (they inherit it)."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _pool_row(
+    tasks: list[Any], cores: int, rounds: int, environment: dict[str, str]
+) -> dict[str, Any]:
+    """Best of ``rounds`` of the serial loop and of the pool, interleaved, and the page faults
+    per task in each (a fresh worker's allocator returns freed blocks to the system)."""
+    serial_best = pool_best = float("inf")
+    with (
+        _environment(environment),
+        multiprocessing.get_context("spawn").Pool(
+            cores, initializer=_warm_worker, initargs=(tasks[0],)
+        ) as pool,
+    ):
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            serial = [_pool_task(t) for t in tasks]
+            serial_best = min(serial_best, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            pooled = pool.map(_pool_task, tasks)
+            pool_best = min(pool_best, time.perf_counter() - t0)
+    assert [s[0] for s in serial] == [p[0] for p in pooled], "pool results differ from serial"
+    speedup = serial_best / pool_best
+    return {
+        "serial_seconds": serial_best,
+        "pool_seconds": pool_best,
+        "speedup": speedup,
+        "efficiency": speedup / cores,
+        "serial_faults_per_task": float(np.mean([s[1] for s in serial])),
+        "pool_faults_per_task": float(np.mean([p[1] for p in pooled])),
+    }
+
+
+def process_pool(n_logs: int, n_samples: int, rounds: int = 3) -> dict[str, Any]:
     """Throughput of a pool of one worker per core against a serial loop over the same logs
-    (a fleet: each log read from its own file, as a worker would)."""
+    (a fleet: each log read from its own file, as a worker would), with the machine's
+    default allocator settings and, as a diagnostic, with glibc's thresholds raised."""
     model, Q, R = long_log_model()
     L = steady_state_gain(model, np.eye(4), np.eye(2)).filter_gain
     logs = simulate(model, Q, R, n_samples, n_runs=n_logs, rng=5)
@@ -266,25 +328,11 @@ def process_pool(n_logs: int, n_samples: int) -> dict[str, Any]:
             path = os.path.join(folder, f"log{k}.npy")
             np.save(path, z)
             tasks.append((model.F, model.H, L, path))
-        t0 = time.perf_counter()
-        serial = [_pool_task(t) for t in tasks]
-        t_serial = time.perf_counter() - t0
-        with multiprocessing.get_context("spawn").Pool(cores) as pool:
-            pool.map(_pool_task, tasks[:cores])  # start-up and imports, not timed
-            t0 = time.perf_counter()
-            pooled = pool.map(_pool_task, tasks)
-            t_pool = time.perf_counter() - t0
-    assert serial == pooled, "pool results differ from serial ones"
-    speedup = t_serial / t_pool
-    return {
-        "n_logs": n_logs,
-        "n_samples": n_samples,
-        "workers": cores,
-        "serial_seconds": t_serial,
-        "pool_seconds": t_pool,
-        "speedup": speedup,
-        "efficiency": speedup / cores,
-    }
+        rows = {
+            "default": _pool_row(tasks, cores, rounds, {}),
+            "allocator": _pool_row(tasks, cores, rounds, ALLOCATOR_ENVIRONMENT),
+        }
+    return {"n_logs": n_logs, "n_samples": n_samples, "workers": cores, "rounds": rounds, **rows}
 
 
 def run(quick: bool = False) -> dict[str, Any]:
@@ -326,13 +374,19 @@ def markdown(result: dict[str, Any]) -> str:
     lines += [
         "",
         f"### Process pool ({pool['n_logs']} logs of N = {pool['n_samples']}, "
-        f"{pool['workers']} workers)",
+        f"{pool['workers']} workers, best of {pool['rounds']})",
         "",
-        "| serial (s) | pool (s) | speed-up | per worker |",
-        "|---|---|---|---|",
-        f"| {pool['serial_seconds']:.3f} | {pool['pool_seconds']:.3f} | {pool['speedup']:.2f}x "
-        f"| {pool['efficiency']:.2f} |",
+        "| allocator | serial (s) | pool (s) | speed-up | per worker | page faults per task "
+        "(serial, pool) |",
+        "|---|---|---|---|---|---|",
     ]
+    for label, text in (("default", "default"), ("allocator", "glibc thresholds raised")):
+        r = pool[label]
+        lines.append(
+            f"| {text} | {r['serial_seconds']:.3f} | {r['pool_seconds']:.3f} "
+            f"| {r['speedup']:.2f}x | {r['efficiency']:.2f} "
+            f"| {r['serial_faults_per_task']:.0f}, {r['pool_faults_per_task']:.0f} |"
+        )
     return "\n".join(lines)
 
 

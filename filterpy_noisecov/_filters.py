@@ -116,13 +116,16 @@ class TransferFilter:
         )
 
     def start(self, x0: FloatArray) -> FloatArray:
+        if not x0.any():  # the default x0 = 0 starts every filter at rest
+            return np.zeros((*x0.shape[:-1], self.n_outputs, len(self.toeplitz)))
         free = np.einsum("kin,...n->...ik", self.free_response, x0)  # (..., p, n)
         return np.asarray(free @ self.toeplitz.T)
 
     def run(self, z: FloatArray, u: FloatArray, state: FloatArray) -> tuple[FloatArray, FloatArray]:
         p = self.n_outputs
         lead = z.shape[:-2]
-        state = np.broadcast_to(state, (*lead, *state.shape[-2:]))
+        if state.shape[:-2] != lead:
+            state = np.broadcast_to(state, (*lead, *state.shape[-2:]))
         carried = np.zeros(state.shape)
         zero = np.zeros((*lead, state.shape[-1]))
         outputs: list[FloatArray] = []

@@ -123,9 +123,7 @@ class ScaledQR:
         k = self.r.shape[0]
         rhs = merged_rows(rhs, self.symmetric_block)
         if self.q is not None and self.correction is not None:
-            qtb = scipy.linalg.solve_triangular(
-                self.correction, self.q.T @ rhs.T, trans="T", check_finite=False
-            )
+            qtb = _upper_triangular_solve(self.correction, self.q.T @ rhs.T, transpose=True)
         elif self.reflectors is None:
             raise ValueError("a ScaledQR needs either q and correction or reflectors")
         else:
@@ -136,8 +134,22 @@ class ScaledQR:
             qtb, _, info = ormqr("L", "T", qr, tau, c, max(lwork, 1), overwrite_c=1)
             if info != 0:  # pragma: no cover - LAPACK argument errors only
                 raise np.linalg.LinAlgError(f"dormqr failed (info = {info})")
-        theta = scipy.linalg.solve_triangular(self.r, qtb[:k], check_finite=False)
+        theta = _upper_triangular_solve(self.r, qtb[:k])
         return np.asarray(theta.T / self.norms)
+
+
+def _upper_triangular_solve(r: FloatArray, b: FloatArray, *, transpose: bool = False) -> FloatArray:
+    """``r^-1 b`` (or ``r^-T b``) for an upper-triangular ``r``: LAPACK's ``trtrs`` called as
+    ``scipy.linalg.solve_triangular`` calls it (a C-ordered ``r`` as its Fortran-ordered
+    transpose), without that function's checks and conversions, which cost several times
+    the solve of a small system."""
+    if r.flags.f_contiguous:
+        x, info = scipy.linalg.lapack.dtrtrs(r, b, lower=0, trans=int(transpose))
+    else:
+        x, info = scipy.linalg.lapack.dtrtrs(r.T, b, lower=1, trans=int(not transpose))
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular triangular factor (trtrs info = {info})")
+    return np.asarray(x)
 
 
 def n_merged_rows(n_rows: int, symmetric_block: int) -> int:
@@ -168,7 +180,7 @@ def merged_rows(rhs: FloatArray, symmetric_block: int) -> FloatArray:
     a subspace that holds every column of the design.
     """
     p = symmetric_block
-    if p == 0:
+    if p <= 1:  # no block, or a 1 x 1 one: no pairs to merge
         return rhs
     block = rhs[:, : p * p].reshape(len(rhs), p, p)
     upper = np.triu_indices(p)

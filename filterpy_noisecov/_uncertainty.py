@@ -35,15 +35,19 @@ SHORT_LOG_RELATIVE_SE = 0.5
 
 
 def relative_standard_errors(
-    structure: ResolvedStructure, theta: FloatArray, standard_errors: FloatArray
+    structure: ResolvedStructure,
+    theta: FloatArray,
+    standard_errors: FloatArray,
+    matrices: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """Each standard error over the size of its parameter (``(..., k)``).
 
     A diagonal entry is measured against its value, an off-diagonal entry
     against ``sqrt(M_ii M_jj)`` (the size of a correlation of one), a basis
-    coefficient against its value. Zero sizes give ``inf``.
+    coefficient against its value. Zero sizes give ``inf``. ``matrices`` are
+    ``structure.split(theta)`` when the caller has them.
     """
-    Q, R = structure.split(theta)
+    Q, R = structure.split(theta) if matrices is None else matrices
     sizes = np.concatenate(
         [
             _sizes(structure.Q, theta[..., : structure.Q.n_parameters], Q),

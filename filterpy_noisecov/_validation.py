@@ -354,18 +354,20 @@ def _time_blocks(lead: FloatArray) -> list[FloatArray]:
     return [lead[:, k : k + TIME_BLOCK] for k in range(0, lead.shape[1], TIME_BLOCK)]
 
 
-def check_informative(z: FloatArray, name: str) -> None:
+def check_informative(z: FloatArray, name: str, *, finite: bool = False) -> None:
     """Refuse a measurement channel that never changes within a log (a dead sensor).
 
     A constant channel carries no noise to estimate: its estimate would be
     zero noise, and a filter built on it would trust a dead sensor fully.
     Missing samples (NaN) are left out: a channel constant over its observed
-    samples is refused, and so is one that is never observed.
+    samples is refused, and so is one that is never observed. ``finite=True``
+    says the caller knows every value is finite (a finite RMS), which skips the
+    search for missing samples.
     """
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
     if lead.shape[1] < 2:
         return  # one sample: too short, which the estimators say in their own terms
-    if any(np.isnan(b).any() for b in _time_blocks(lead)):
+    if not finite and any(np.isnan(b).any() for b in _time_blocks(lead)):
         _check_informative_with_gaps(lead, name, z.ndim == 3)
         return
     constant = lead[:, 1] == lead[:, 0]  # (runs, channels); a working sensor differs at once
@@ -425,8 +427,7 @@ def root_mean_square(z: FloatArray) -> float:
     if z.size == 0:
         return 0.0
     with np.errstate(over="ignore", invalid="ignore"):
-        axes = "abcdefghijklmnop"[: z.ndim]
-        squares = float(np.einsum(f"{axes},{axes}->", z, z))  # one pass, no temporary
+        squares = _sum_of_squares(z)
     if np.isfinite(squares) and squares > 1e-200:  # no overflow, and underflow cannot matter
         return float(np.sqrt(squares / z.size))
     lead = z.reshape(-1, z.shape[-2], z.shape[-1])
@@ -442,6 +443,17 @@ def root_mean_square(z: FloatArray) -> float:
             for b in blocks
         )
     return unit * float(np.sqrt(squares / z.size))
+
+
+def _sum_of_squares(z: FloatArray) -> float:
+    """``sum(z**2)`` in one pass with no temporary: the BLAS dot product of a contiguous
+    array's flat view (about 5x einsum's speed), einsum's loop otherwise (``vdot`` would
+    copy a strided array)."""
+    if z.flags.c_contiguous:
+        flat = z.reshape(-1)
+        return float(np.dot(flat, flat))
+    axes = "abcdefghijklmnop"[: z.ndim]
+    return float(np.einsum(f"{axes},{axes}->", z, z))
 
 
 def data_scale(z: FloatArray, rms: float | None = None) -> float:

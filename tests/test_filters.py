@@ -169,3 +169,15 @@ def test_standard_errors_of_a_large_batch_equal_those_of_each_run_alone():
         assert np.allclose(
             batch.parameter_covariance[run], alone.parameter_covariance, rtol=1e-10, atol=0
         )
+
+
+def test_a_zero_prior_state_starts_the_transfer_filters_at_rest():
+    """x0 = 0 (the default) skips the free-response products: the same shape and zeros as
+    the general formula gives, for one log and for a batch."""
+    model = _model(1, 3, 2, 1)
+    transfer = TransferFilter(model, _gain(model))
+    for lead in ((), (4,)):
+        zero = transfer.start(np.zeros((*lead, 3)))
+        general = transfer.start(np.full((*lead, 3), 1e-300))
+        assert zero.shape == general.shape
+        assert not zero.any()

@@ -4,6 +4,8 @@ import scipy.linalg
 from hypothesis import given
 from hypothesis import strategies as st
 
+from filterpy_noisecov._identifiability import _upper_triangular_solve
+from filterpy_noisecov._validation import root_mean_square
 from filterpy_noisecov.testing.internals import SchurForm, project_psd, psd_factor, symmetric_basis
 from filterpy_noisecov.testing.strategies import build_stable_matrix
 
@@ -64,3 +66,35 @@ def test_project_psd_and_factor():
 def test_empty_schur(n):
     s = SchurForm(np.zeros((n, n)))
     assert s.solve_stein(np.zeros((1, n, n))).shape == (1, n, n)
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+@pytest.mark.parametrize("transpose", [False, True])
+def test_the_triangular_solve_is_scipys_bit_for_bit(order, transpose):
+    """The least squares' direct LAPACK call gives exactly what scipy.linalg.solve_triangular
+    gives (estimates must not change), and refuses a singular factor."""
+    rng = np.random.default_rng(0)
+    for k in (1, 3, 12):
+        r = np.array(np.triu(rng.standard_normal((k, k))) + 3 * np.eye(k), order=order)
+        b = rng.standard_normal((k, 4))
+        expected = scipy.linalg.solve_triangular(
+            r, b, trans="T" if transpose else "N", check_finite=False
+        )
+        assert np.array_equal(_upper_triangular_solve(r, b, transpose=transpose), expected)
+    singular = np.array(np.triu(np.ones((3, 3))), order=order)
+    singular[1, 1] = 0.0
+    with pytest.raises(np.linalg.LinAlgError, match="singular"):
+        _upper_triangular_solve(singular, np.ones((3, 1)), transpose=transpose)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e200, 1e-200])
+def test_the_rms_is_the_same_for_contiguous_and_strided_logs(scale):
+    """The RMS takes BLAS's dot product of a contiguous log and einsum's loop of a strided
+    one (no copy): the two agree, also where squares leave float64 (then it is scaled)."""
+    z = scale * np.random.default_rng(1).standard_normal((3, 5000, 4))
+    strided = z[:, :, ::2]
+    expected = float(np.sqrt(np.mean((strided / scale) ** 2))) * scale
+    assert not strided.flags.c_contiguous
+    assert root_mean_square(strided) == pytest.approx(expected, rel=1e-12)
+    assert root_mean_square(np.ascontiguousarray(strided)) == pytest.approx(expected, rel=1e-12)
+    assert not np.isfinite(root_mean_square(np.where(z > 0, np.inf, z)))

@@ -147,6 +147,20 @@ def test_changed_model_arrays_miss_the_cache():
     np.testing.assert_allclose(thin.Q * 4.0, first.Q, rtol=1e-9)  # G enters the key
 
 
+def test_a_model_made_writeable_and_changed_misses_the_cache():
+    """A model's key is kept per object while its arrays are read-only; one whose array is
+    made writeable and changed in place is keyed afresh (no stale design, gain or lags)."""
+    model = LinearModel([[0.9]], [[1.0]])
+    z = simulate(model, 0.5, 1.0, 20_000, rng=3)
+    first = _quiet(model, z, filter_gain=[[0.2]])
+    model.F.flags.writeable = True
+    model.F[0, 0] = 0.8
+    changed = _quiet(model, z, filter_gain=[[0.2]])
+    expected = _quiet(LinearModel([[0.8]], [[1.0]]), z, filter_gain=[[0.2]])
+    assert np.array_equal(changed.theta, expected.theta)
+    assert not np.allclose(changed.theta, first.theta)
+
+
 def test_structure_and_lags_enter_the_key():
     z = simulate(MODEL4, np.eye(4), np.eye(2), 4000, rng=2)
     q_diagonal = NoiseStructure(Q="diagonal")

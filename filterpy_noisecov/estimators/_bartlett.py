@@ -104,6 +104,7 @@ def bartlett_parameter_covariance(
     *,
     basis: BartlettBasis | None = None,
     pinv: FloatArray | None = None,
+    matrices: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """Asymptotic covariance of the CM parameters, one ``(k, k)`` matrix per run.
 
@@ -129,11 +130,13 @@ def bartlett_parameter_covariance(
         directly at its own ``Q`` and ``R``.
     pinv : (k, rows) array, optional
         ``np.linalg.pinv(design)``, when the caller keeps it.
+    matrices : (Q, R), optional
+        ``structure.split(theta)``, when the caller has them.
     """
     given = basis is not None
     if basis is None:
         basis = BartlettBasis(model, filter_gain, n_lags, tail)
-    Q, R = structure.split(theta)
+    Q, R = structure.split(theta) if matrices is None else matrices
     Q, R = project_psd(Q), project_psd(R)
     runs, n_basis = theta.shape[0], basis.n_basis
     # Weighing a kept basis pays when its solves are no more than those of the runs' own

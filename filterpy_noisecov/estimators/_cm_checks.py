@@ -27,7 +27,11 @@ def check_start(
 ) -> None:
     """Refuse an x0 so far from the data that its start-up transient would swamp the log
     (``observed``: the mask of a log with missing entries, zero in ``z``)."""
-    first = z[..., 0, :] - start @ model.H.T - u[..., 0, :] @ model.D.T
+    first = z[..., 0, :]
+    if start.any():  # the default x0 = 0 predicts zero
+        first = first - start @ model.H.T
+    if model.n_inputs:
+        first = first - u[..., 0, :] @ model.D.T
     if observed is not None:
         first = first * observed[..., 0, :]
     with np.errstate(over="ignore", invalid="ignore"):

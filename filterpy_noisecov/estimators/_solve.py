@@ -82,6 +82,7 @@ class _Solution(NamedTuple):
 
     theta: FloatArray
     theta_unconstrained: FloatArray
+    unconstrained_matrices: tuple[FloatArray, FloatArray]  # Q and R of theta_unconstrained
     min_eigenvalues: FloatArray
     active: BoolArray
     converged: BoolArray
@@ -114,7 +115,7 @@ def solve_cm(
     check_constraint(constraint)
     batch = Batch.of(autocovariance, base_ndim=3)
     C = batch.runs
-    extra = data_scale(np.sqrt(np.abs(C)))  # given autocovariances near the ends of float64
+    extra = _autocovariance_scale(C)  # given autocovariances near the ends of float64
     if extra != 1.0:
         C, scale2 = C / extra**2, scale2 * extra**2
     scaled = _scaled_design(design, 1.0 / scale2)
@@ -122,10 +123,11 @@ def solve_cm(
     sol = _least_squares(scaled, rhs, constraint)
     n_used = n_samples - burn_in
     given = None if sample_covariance is None else sample_covariance / extra**4
-    covariance, on_boundary, notes = _uncertainty(scaled, sol, n_used, scale2, facts, given)
     structure = scaled.structure
-    Q, R = structure.split(sol.theta)
-    Q_u, R_u = structure.split(sol.theta_unconstrained)
+    Q_u, R_u = sol.unconstrained_matrices
+    # Without an active constraint the two solutions are one (records copy their arrays).
+    Q, R = structure.split(sol.theta) if np.any(sol.active) else (Q_u, R_u)
+    covariance, on_boundary, notes = _uncertainty(scaled, sol, (Q, R), n_used, scale2, facts, given)
     fitted = (sol.theta @ scaled.matrix.T).reshape(C.shape) + scaled.offset
 
     def pick(array: np.ndarray[Any, np.dtype[Any]], power: int = 0) -> Any:
@@ -164,6 +166,16 @@ def solve_cm(
     )
 
 
+def _autocovariance_scale(C: FloatArray) -> float:
+    """``data_scale`` of ``sqrt|C|``, whose RMS is ``sqrt(mean |C|)`` (no square roots of
+    every entry, no squares that could leave float64)."""
+    with np.errstate(over="ignore"):
+        mean = float(np.abs(C).mean()) if C.size else 0.0
+    if np.isfinite(mean):
+        return data_scale(C, float(np.sqrt(mean)))
+    return data_scale(np.sqrt(np.abs(C)))
+
+
 def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) -> _Solution:
     """Unconstrained solution of every run, then the PSD-constrained one where it is indefinite."""
     A, structure = design.matrix, design.structure
@@ -172,7 +184,8 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
     if factor is None:
         factor = ScaledQR.of(A, np.linalg.norm(A, axis=0))
     theta_u = factor.solve(rhs)
-    mins, relative = smallest_eigenvalues(*structure.split(theta_u))
+    unconstrained = structure.split(theta_u)
+    mins, relative = smallest_eigenvalues(*unconstrained)
     indefinite = np.any(relative < -1e-12, axis=-1)
     theta = theta_u.copy()
     converged = np.ones(n_runs, dtype=bool)
@@ -196,21 +209,23 @@ def _least_squares(design: CMDesign, rhs: FloatArray, constraint: Constraint) ->
             IndefiniteEstimateWarning,
         )
     active = indefinite if constraint == "psd" else np.zeros(n_runs, dtype=bool)
-    return _Solution(theta, theta_u, mins, active, converged)
+    return _Solution(theta, theta_u, unconstrained, mins, active, converged)
 
 
 def _uncertainty(
     design: CMDesign,
     sol: _Solution,
+    matrices: tuple[FloatArray, FloatArray],
     n_used: int,
     scale2: float,
     facts: GainFacts | None,
     sample_covariance: FloatArray | None = None,
 ) -> tuple[FloatArray, BoolArray, tuple[str, ...]]:
-    """Parameter covariance, boundary flags and notes; the short-log and boundary warnings."""
+    """Parameter covariance, boundary flags and notes; the short-log and boundary warnings
+    (``matrices``: ``Q`` and ``R`` of ``sol.theta``)."""
     structure = design.structure
     if sample_covariance is None:
-        covariance, notes = _parameter_covariance(design, sol.theta, n_used, facts)
+        covariance, notes = _parameter_covariance(design, sol.theta, n_used, facts, matrices)
     else:  # Cov(theta) = A^+ Cov(C_hat) A^+T
         pinv = np.linalg.pinv(design.matrix)
         k = pinv.shape[0]
@@ -220,17 +235,19 @@ def _uncertainty(
         notes = ("standard errors from batch means of the lag products",)
     se = np.sqrt(np.maximum(np.diagonal(covariance, axis1=-2, axis2=-1), 0.0))
     if np.any(sol.active):  # only constrained runs can sit on the boundary
-        Q, R = structure.split(sol.theta)
-        zero_counts = _boundary_counts(structure, Q, R, se) * sol.active[:, None]
+        zero_counts = _boundary_counts(structure, *matrices, se) * sol.active[:, None]
+        on_boundary = np.any(zero_counts > 0, axis=1)
+        warn_boundary(on_boundary, zero_counts, _se_text(structure, se * scale2, on_boundary))
+        boundary_params = _boundary_parameters(structure, sol.theta, on_boundary)
     else:
-        zero_counts = np.zeros((sol.active.shape[0], 2), dtype=np.intp)
-    on_boundary = np.any(zero_counts > 0, axis=1)
-    warn_boundary(on_boundary, zero_counts, _se_text(structure, se * scale2, on_boundary))
-    boundary_params = _boundary_parameters(structure, sol.theta, on_boundary)
-    relative = relative_standard_errors(structure, sol.theta, se)
+        on_boundary = np.zeros(sol.active.shape[0], dtype=bool)
+        boundary_params = np.zeros(sol.theta.shape, dtype=bool)
+    relative = relative_standard_errors(structure, sol.theta, se, matrices)
     warn_short_log(structure.names, relative, boundary_params, n_used)
-    with np.errstate(over="ignore"):
-        overflow = not np.all(np.isfinite(covariance * scale2 * scale2))
+    overflow = False
+    if scale2 > 1.0:  # only data scaled down can give variances beyond float64
+        with np.errstate(over="ignore"):
+            overflow = not np.all(np.isfinite(covariance * scale2 * scale2))
     if overflow and np.all(np.isfinite(covariance)):  # parameter variances beyond float64
         covariance = np.full_like(covariance, np.nan)
         notes += (
@@ -248,10 +265,15 @@ def _scaled_design(design: CMDesign, factor: float) -> CMDesign:
 
 
 def _parameter_covariance(
-    design: CMDesign, theta: FloatArray, n_used: int, facts: GainFacts | None = None
+    design: CMDesign,
+    theta: FloatArray,
+    n_used: int,
+    facts: GainFacts | None = None,
+    matrices: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, tuple[str, ...]]:
     """Bartlett covariance of every run's parameters, or NaN with a note saying why not
-    (``facts``: the design's :class:`GainFacts`, when the caller has them)."""
+    (``facts``: the design's :class:`GainFacts`, ``matrices``: ``Q`` and ``R`` of
+    ``theta``, when the caller has them)."""
     k = theta.shape[1]
     nan = np.full((theta.shape[0], k, k), np.nan)
     if n_used <= 0:
@@ -276,6 +298,7 @@ def _parameter_covariance(
         tail,
         basis=facts.bartlett_basis(design.n_lags),
         pinv=facts.pseudo_inverse(design.matrix),
+        matrices=matrices,
     )
     return cov, ()
 

@@ -248,7 +248,7 @@ def run_cm(model: LinearModel, data: Data, options: CMOptions) -> CMEstimate:
         one_pass = GappedPass.of(model, data, z, o, refining, recorded)
     else:
         start_gain, gain_source, notes = resolve_gain(model, o.filter_gain, o.Q0, o.R0, z.shape[-2])
-        check_informative(z, "measurements")
+        check_informative(z, "measurements", finite=True)  # a finite RMS: no NaN
         one_pass = _Pass.of(model, data, z, o, rms)
     if not one_pass.refining:
         est = _first_pass(model, one_pass, start_gain, gain_source, o, share, z.shape[-2])
