@@ -221,7 +221,26 @@ def _fleet_log(a: float, q: float, r: float, n: int, seed: int) -> np.ndarray:
     return z[:, None]
 
 
-def fleet(n_logs: int, shortest: int, longest: int) -> dict[str, Any]:
+#: glibc settings for the workers' allocator comparison: large blocks from the heap, kept
+#: (distributed's default environment sets MALLOC_TRIM_THRESHOLD_=65536, which also turns
+#: off glibc's adaptive mmap threshold: every array of 128 KiB or more is mapped afresh).
+RAISED_ALLOCATOR = {"MALLOC_MMAP_THRESHOLD_": 2**26, "MALLOC_TRIM_THRESHOLD_": 2**27}
+
+
+def fleet(
+    n_logs: int, shortest: int, longest: int, allocator: dict[str, int] | None = None
+) -> dict[str, Any]:
+    """Pooled CM of ``n_logs`` logs persisted on a LocalCluster of 1 and ``cores`` workers
+    (``allocator``: glibc variables added to the workers' environment)."""
+    import dask
+    import distributed  # noqa: F401  (registers the distributed.* configuration read here)
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ")) | (allocator or {})
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        return _fleet(n_logs, shortest, longest)
+
+
+def _fleet(n_logs: int, shortest: int, longest: int) -> dict[str, Any]:
     import dask
     import dask.array as da
     import distributed
@@ -273,6 +292,10 @@ def run(quick: bool = False, full: bool = False) -> dict[str, Any]:
         "equality": equality(10**6),
         "out_of_core": out_of_core(2 * 10**8 if full else 2 * 10**7),
         "fleet": fleet(10**4, 10**3, 10**5) if full else fleet(2000, 10**3, 10**4),
+        "allocator": {
+            "distributed's default": fleet(2000, 10**3, 10**5),
+            "glibc thresholds raised": fleet(2000, 10**3, 10**5, RAISED_ALLOCATOR),
+        },
     }
 
 
@@ -320,4 +343,19 @@ def markdown(result: dict[str, Any]) -> str:
         + ", ".join(f"{e:.2f}" for e in fl["error / SE"])
         + " standard errors off"
     )
+    if "allocator" in result:
+        lines += [
+            "",
+            "Workers' allocator (2000 logs of 10^3-10^5 samples; distributed's default "
+            "environment sets MALLOC_TRIM_THRESHOLD_=65536):",
+            "",
+            "| workers' environment | 1 worker (s) | 2 workers (s) | scaling efficiency |",
+            "|---|---|---|---|",
+        ]
+        for label, row in result["allocator"].items():
+            times = [v for k, v in row.items() if k.endswith("(s)")]
+            lines.append(
+                f"| {label} | {times[0]:.2f} | {times[-1]:.2f} "
+                f"| {row.get('scaling efficiency', float('nan')):.2f} |"
+            )
     return "\n".join(lines)

@@ -157,8 +157,12 @@ def long_log(n_samples: int, repeats: int) -> dict[str, Any]:
 
     calls = (package, package_one_thread, reference, floor, filter_pass)
     for label, busy in (("idle", False), ("busy", True)):
+        # On a busy machine a call gets a whole core only now and then: three times the
+        # rounds give every call the same fair chance of one (a slowdown from BLAS
+        # threads waiting for each other, the failure this row is for, shows in every round).
+        rounds = 3 * repeats if busy else repeats
         with every_core_busy() if busy else _nothing():
-            t_pkg, t_one, t_ref, t_floor, t_pass = best_interleaved(calls, repeats)
+            t_pkg, t_one, t_ref, t_floor, t_pass = best_interleaved(calls, rounds)
         rows[label] = {
             "package_seconds": t_pkg,
             "package_one_blas_thread_seconds": t_one,
@@ -364,10 +368,10 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {r['vs_one_thread']:.2f}x | {r['vs_floor']:.1f}x |"
         )
     lines += ["", "### Small problems (minimal reference: data pass + plain least squares)", ""]
-    lines += ["| case | package (s) | reference (s) | ratio |", "|---|---|---|---|"]
+    lines += ["| case | package (ms) | reference (ms) | ratio |", "|---|---|---|---|"]
     for name, r in result["small"].items():
         lines.append(
-            f"| {name} | {r['package_seconds']:.4f} | {r['reference_seconds']:.4f} "
+            f"| {name} | {1e3 * r['package_seconds']:.3g} | {1e3 * r['reference_seconds']:.3g} "
             f"| {r['vs_reference']:.2f}x |"
         )
     pool = result["pool"]

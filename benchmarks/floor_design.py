@@ -4,7 +4,8 @@ Each case runs in a fresh process (so its peak RSS is its own): the model of
 ``bench_scale._model`` (random stable F, unit-norm rows of H, diagonal Q), the
 steady-state gain of the true covariances, N = 10^4 samples, ``estimate_cm``
 with ``constraint="none"``. Reported: wall time of the estimate, the traced
-peak (``tracemalloc``, a second run) and the process's peak RSS, the time of the
+peak (``tracemalloc``, a second run) and the process's peak RSS during the estimate
+(imports, model and log included; the separate timings after it excluded), the time of the
 design build (blocked Stein solves) and of the factorisation shared by the rank
 test and the solve, and, for small n, the former complex-Schur kernel's design
 build measured in the same process for comparison. The CPU time and the load
@@ -81,16 +82,22 @@ def _reset_peak_rss() -> None:
         pass
 
 
-def _peak_rss_mib() -> float:
-    """Peak resident set size of this process since the last reset (VmHWM), in MiB."""
+def _status_mib(field: str) -> float:
+    """A memory line of ``/proc/self/status`` (``VmHWM``, ``VmRSS``) in MiB, NaN where unknown."""
     try:
         with open("/proc/self/status") as handle:
             for line in handle:
-                if line.startswith("VmHWM:"):
+                if line.startswith(f"{field}:"):
                     return float(line.split()[1]) / 1024
     except OSError:
         pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return float("nan")
+
+
+def _peak_rss_mib() -> float:
+    """Peak resident set size of this process since the last reset (VmHWM), in MiB."""
+    peak = _status_mib("VmHWM")
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 if np.isnan(peak) else peak
 
 
 def _case(
@@ -114,9 +121,12 @@ def _case(
                 model, z, filter_gain=L, structure=structure, constraint="none", n_lags=n_lags
             )
 
+        _reset_peak_rss()  # the estimate's own peak: the model and the log are already held
+        rss_before = _status_mib("VmRSS")
         t0, c0 = time.perf_counter(), time.process_time()
         est = estimate()
         seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
+        rss = _peak_rss_mib()  # before the separate timings below build the design again
         mapping = AutocovarianceMap(model, L, est.n_lags)
         t0 = time.perf_counter()
         columns, bounds = mapping.stacked(resolved.Q.basis, resolved.R.basis)
@@ -141,7 +151,8 @@ def _case(
         "cpu_seconds": cpu_seconds,
         "load_average": os.getloadavg()[0],
         "peak_mib": traced,
-        "rss_mib": _peak_rss_mib(),
+        "rss_mib": rss,
+        "rss_before_mib": rss_before,
         "design_seconds": design_seconds,
         "factor_seconds": factor_seconds,
         "solve_share": factor_seconds / seconds,
@@ -180,7 +191,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"### CM design at large n (N = {result['n_samples']}, unconstrained solve)",
         "",
         "| case | BLAS threads | parameters | estimate (CPU) | load | traced peak | peak RSS "
-        "| design build | rank test + QR (share) | former design build |",
+        "(before) | design build | rank test + QR (share) | former design build |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
@@ -188,7 +199,7 @@ def markdown(result: dict[str, Any]) -> str:
         lines.append(
             f"| {r['case']} | {r['threads']} | {r['n_parameters']} | {r['seconds']:.2f} s "
             f"({r['cpu_seconds']:.2f} s) | {r['load_average']:.1f} | {r['peak_mib']:.0f} MiB | "
-            f"{r['rss_mib']:.0f} MiB | {r['design_seconds']:.2f} s | "
+            f"{r['rss_mib']:.0f} MiB ({r['rss_before_mib']:.0f}) | {r['design_seconds']:.2f} s | "
             f"{r['factor_seconds']:.2f} s ({100 * r['solve_share']:.0f} %) | {old} |"
         )
     return "\n".join(lines)
