@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from allocator import DEFAULT, RAISED, environment
 
 from filterpy_noisecov import (
     CMStatistics,
@@ -221,22 +222,13 @@ def _fleet_log(a: float, q: float, r: float, n: int, seed: int) -> np.ndarray:
     return z[:, None]
 
 
-#: glibc settings for the workers' allocator comparison: large blocks from the heap, kept
-#: (distributed's default environment sets MALLOC_TRIM_THRESHOLD_=65536, which also turns
-#: off glibc's adaptive mmap threshold: every array of 128 KiB or more is mapped afresh).
-RAISED_ALLOCATOR = {"MALLOC_MMAP_THRESHOLD_": 2**26, "MALLOC_TRIM_THRESHOLD_": 2**27}
-
-
 def fleet(
-    n_logs: int, shortest: int, longest: int, allocator: dict[str, int] | None = None
+    n_logs: int, shortest: int, longest: int, variables: dict[str, str | None] | None = None
 ) -> dict[str, Any]:
     """Pooled CM of ``n_logs`` logs persisted on a LocalCluster of 1 and ``cores`` workers
-    (``allocator``: glibc variables added to the workers' environment)."""
-    import dask
-    import distributed  # noqa: F401  (registers the distributed.* configuration read here)
-
-    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ")) | (allocator or {})
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+    (``variables``: the glibc allocator variables of the workers' environment, see
+    ``allocator.py``; None leaves the environment as it is)."""
+    with environment(variables or {}):
         return _fleet(n_logs, shortest, longest)
 
 
@@ -293,8 +285,8 @@ def run(quick: bool = False, full: bool = False) -> dict[str, Any]:
         "out_of_core": out_of_core(2 * 10**8 if full else 2 * 10**7),
         "fleet": fleet(10**4, 10**3, 10**5) if full else fleet(2000, 10**3, 10**4),
         "allocator": {
-            "distributed's default": fleet(2000, 10**3, 10**5),
-            "glibc thresholds raised": fleet(2000, 10**3, 10**5, RAISED_ALLOCATOR),
+            "distributed's default": fleet(2000, 10**3, 10**5, DEFAULT),
+            "glibc thresholds raised": fleet(2000, 10**3, 10**5, RAISED),
         },
     }
 

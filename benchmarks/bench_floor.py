@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 import scipy.signal
+from allocator import DEFAULT, RAISED, environment
 from threadpoolctl import threadpool_limits
 
 from filterpy_noisecov import (
@@ -268,37 +269,19 @@ def _warm_worker(task: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> None:
     _pool_task(task)
 
 
-#: glibc's allocator settings for the "allocator" row: large blocks from the heap, kept.
-ALLOCATOR_ENVIRONMENT = {"MALLOC_MMAP_THRESHOLD_": str(2**26), "MALLOC_TRIM_THRESHOLD_": str(2**27)}
-
-
-@contextmanager
-def _environment(values: dict[str, str]) -> Iterator[None]:
-    """``os.environ`` with ``values`` while spawned workers start (they inherit it)."""
-    before = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _pool_row(
-    tasks: list[Any], cores: int, rounds: int, environment: dict[str, str]
+    tasks: list[Any], cores: int, rounds: int, variables: dict[str, str | None]
 ) -> dict[str, Any]:
     """Best of ``rounds`` of the serial loop and of the pool, interleaved, and the page faults
     per task in each (a fresh worker's allocator returns freed blocks to the system)."""
     serial_best = pool_best = float("inf")
     with (
-        _environment(environment),
+        environment(variables),
         multiprocessing.get_context("spawn").Pool(
             cores, initializer=_warm_worker, initargs=(tasks[0],)
         ) as pool,
     ):
+        pool.map(_pool_task, tasks)  # untimed: waits for every worker's start-up and warm-up
         for _ in range(rounds):
             t0 = time.perf_counter()
             serial = [_pool_task(t) for t in tasks]
@@ -333,8 +316,8 @@ def process_pool(n_logs: int, n_samples: int, rounds: int = 3) -> dict[str, Any]
             np.save(path, z)
             tasks.append((model.F, model.H, L, path))
         rows = {
-            "default": _pool_row(tasks, cores, rounds, {}),
-            "allocator": _pool_row(tasks, cores, rounds, ALLOCATOR_ENVIRONMENT),
+            "default": _pool_row(tasks, cores, rounds, DEFAULT),
+            "allocator": _pool_row(tasks, cores, rounds, RAISED),
         }
     return {"n_logs": n_logs, "n_samples": n_samples, "workers": cores, "rounds": rounds, **rows}
 

@@ -6,7 +6,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import Literal, Union
+from typing import Any, Literal, Union
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -133,13 +133,17 @@ class LinearModel:
                 f"time-varying matrices disagree on the number of time steps ({listed}); "
                 "give every time-varying matrix the same leading axis (n_samples, ...)."
             )
-        object.__setattr__(self, "F", readonly(F_arr))
-        object.__setattr__(self, "H", readonly(H_arr))
-        object.__setattr__(self, "G", readonly(G_arr))
-        object.__setattr__(self, "B", readonly(B_arr))
-        object.__setattr__(self, "D", readonly(D_arr))
+        for name, array in zip("FHGBD", (F_arr, H_arr, G_arr, B_arr, D_arr), strict=True):
+            object.__setattr__(self, name, _owned_readonly(array))
         object.__setattr__(self, "dt", _check_dt(dt))
         object.__setattr__(self, "n_steps", next(iter(steps.values()), None))
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickled and deep-copied models keep read-only arrays (pickle makes them writeable)."""
+        for name, value in state.items():
+            if isinstance(value, np.ndarray):
+                value = _owned_readonly(value)
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_callables(
@@ -255,6 +259,12 @@ class LinearModel:
 
 #: Model matrices with entries beyond this are refused: their products leave float64.
 MAX_MODEL_ENTRY = 1e100
+
+
+def _owned_readonly(array: FloatArray) -> FloatArray:
+    """``array`` read-only and owning its memory (a view's writeable base, such as the 0-d
+    array a scalar is read into, could otherwise still change it)."""
+    return readonly(array if array.base is None else array.copy())
 
 
 def _system_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None]) -> FloatArray:

@@ -87,10 +87,11 @@ def test_the_triangular_solve_is_scipys_bit_for_bit(order, transpose):
         _upper_triangular_solve(singular, np.ones((3, 1)), transpose=transpose)
 
 
-@pytest.mark.parametrize("scale", [1.0, 1e200, 1e-200])
+@pytest.mark.parametrize("scale", [1.0, 1e100, 1e-100, 1e200, 1e-200])
 def test_the_rms_is_the_same_for_contiguous_and_strided_logs(scale):
     """The RMS takes BLAS's dot product of a contiguous log and einsum's loop of a strided
-    one (no copy): the two agree, also where squares leave float64 (then it is scaled)."""
+    one (no copy): the two agree (1e+-100: both take their one-pass path), also where
+    squares leave float64 (1e+-200: then it is scaled); NaN and infinity come through."""
     z = scale * np.random.default_rng(1).standard_normal((3, 5000, 4))
     strided = z[:, :, ::2]
     expected = float(np.sqrt(np.mean((strided / scale) ** 2))) * scale
@@ -98,3 +99,6 @@ def test_the_rms_is_the_same_for_contiguous_and_strided_logs(scale):
     assert root_mean_square(strided) == pytest.approx(expected, rel=1e-12)
     assert root_mean_square(np.ascontiguousarray(strided)) == pytest.approx(expected, rel=1e-12)
     assert not np.isfinite(root_mean_square(np.where(z > 0, np.inf, z)))
+    with_nan = z.copy()
+    with_nan[1, 2500, 3] = np.nan
+    assert np.isnan(root_mean_square(with_nan))

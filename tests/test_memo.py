@@ -147,14 +147,18 @@ def test_changed_model_arrays_miss_the_cache():
     np.testing.assert_allclose(thin.Q * 4.0, first.Q, rtol=1e-9)  # G enters the key
 
 
-def test_a_model_made_writeable_and_changed_misses_the_cache():
-    """A model's key is kept per object while its arrays are read-only; one whose array is
-    made writeable and changed in place is keyed afresh (no stale design, gain or lags)."""
+@pytest.mark.parametrize("frozen_again", [False, True])
+def test_a_model_changed_in_place_misses_the_cache(frozen_again):
+    """The caches key a model by its arrays' bytes on every call: one changed in place (made
+    writeable and changed, and frozen again after) gets the estimate of its new values,
+    never a stale design, gain or lags (a read-only flag proves nothing)."""
     model = LinearModel([[0.9]], [[1.0]])
     z = simulate(model, 0.5, 1.0, 20_000, rng=3)
     first = _quiet(model, z, filter_gain=[[0.2]])
     model.F.flags.writeable = True
     model.F[0, 0] = 0.8
+    if frozen_again:
+        model.F.flags.writeable = False
     changed = _quiet(model, z, filter_gain=[[0.2]])
     expected = _quiet(LinearModel([[0.8]], [[1.0]]), z, filter_gain=[[0.2]])
     assert np.array_equal(changed.theta, expected.theta)

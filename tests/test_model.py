@@ -1,3 +1,6 @@
+import copy
+import pickle
+
 import numpy as np
 import pytest
 
@@ -124,3 +127,20 @@ def test_time_varying_model():
     same = LinearModel.from_callables(np.eye(2) * 0.9, lambda k: [[1.0, 0.1 * k]], 20)
     assert np.array_equal(same.H, model.H)
     assert "n_steps=20" in repr(model)
+
+
+@pytest.mark.parametrize("how", ["scalar F", "pickled", "deep-copied"])
+def test_a_models_arrays_stay_its_own_and_read_only(how):
+    """A scalar F is read into an array of its own (no writeable base behind a read-only
+    view), and a model that was pickled or deep-copied keeps read-only arrays."""
+    model = LinearModel(0.9, [[1.0]], B=[[0.5]])
+    if how == "pickled":
+        model = pickle.loads(pickle.dumps(model))
+    elif how == "deep-copied":
+        model = copy.deepcopy(model)
+    for name in "FHGBD":
+        array = getattr(model, name)
+        assert array.base is None
+        with pytest.raises(ValueError, match="read-only"):
+            array[...] = 0.0
+    assert model.F[0, 0] == 0.9 and model.B[0, 0] == 0.5

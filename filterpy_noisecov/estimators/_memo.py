@@ -14,7 +14,6 @@ never cached either, their callers still decide them per call.
 from __future__ import annotations
 
 import threading
-import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from dataclasses import replace
@@ -99,27 +98,13 @@ def array_key(array: FloatArray) -> tuple[str, tuple[int, ...], bytes]:
 
 
 def model_key(model: LinearModel) -> tuple[Hashable, ...]:
-    """Everything of a model the correlation method reads.
-
-    A model's arrays are its own read-only copies, so its key is computed once per
-    model object (it is read several times per estimate) and trusted while every
-    array is still read-only; one made writeable again gets its key afresh.
-    """
-    arrays = (model.F, model.H, model.G, model.B, model.D)
-    frozen = not any(a.flags.writeable for a in arrays)
-    known = _MODEL_KEYS.get(model) if frozen else None
-    if known is not None:
-        return known
-    key = (*(array_key(a) for a in arrays), model.dt)
-    if frozen:
-        _MODEL_KEYS[model] = key
-    return key
-
-
-#: Keys of the models in use (dropped with the model).
-_MODEL_KEYS: weakref.WeakKeyDictionary[LinearModel, tuple[Hashable, ...]] = (
-    weakref.WeakKeyDictionary()
-)
+    """Everything of a model the correlation method reads (its arrays' bytes, read on every
+    call: a read-only flag proves nothing, since an array can be made writeable, changed and
+    frozen again, or changed through a writeable base)."""
+    return (
+        *(array_key(a) for a in (model.F, model.H, model.G, model.B, model.D)),
+        model.dt,
+    )
 
 
 def structure_key(structure: ResolvedStructure) -> tuple[Hashable, ...]:
@@ -283,7 +268,7 @@ def cached_design(
 
 def clear_caches() -> None:
     """Forget every cached design and gain (for tests and memory-conscious callers)."""
-    for cache in (_GAINS, _DESIGNS, _LAGS, _STRUCTURES, _MODEL_KEYS):
+    for cache in (_GAINS, _DESIGNS, _LAGS, _STRUCTURES):
         cache.clear()
 
 
