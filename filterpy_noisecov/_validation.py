@@ -447,8 +447,8 @@ def root_mean_square(z: FloatArray) -> float:
 
 def _sum_of_squares(z: FloatArray) -> float:
     """``sum(z**2)`` in one pass with no temporary: the BLAS dot product of a contiguous
-    array's flat view (about 5x einsum's speed), einsum's loop otherwise (``vdot`` would
-    copy a strided array)."""
+    array's flat view (several times einsum's speed), einsum's loop otherwise (``vdot``
+    would copy a strided array)."""
     if z.flags.c_contiguous:
         flat = z.reshape(-1)
         return float(np.dot(flat, flat))

@@ -100,7 +100,7 @@ def array_key(array: FloatArray) -> tuple[str, tuple[int, ...], bytes]:
 def model_key(model: LinearModel) -> tuple[Hashable, ...]:
     """Everything of a model the correlation method reads (its arrays' bytes, read on every
     call: a read-only flag proves nothing, since an array can be made writeable, changed and
-    frozen again, or changed through a writeable base)."""
+    frozen again)."""
     return (
         *(array_key(a) for a in (model.F, model.H, model.G, model.B, model.D)),
         model.dt,
