@@ -8,7 +8,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ._linalg import FloatArray
-from ._result import IdentifiabilityReport, MLEEstimate, fields_dict, freeze_arrays
+from ._result import (
+    IdentifiabilityReport,
+    MLEEstimate,
+    fields_dict,
+    freeze_arrays,
+    indented_matrix,
+)
 from .diagnostics import WhitenessReport, plot_autocorrelation
 
 __all__ = ["NonlinearMLEEstimate", "NonlinearTuningReport"]
@@ -129,8 +135,8 @@ class NonlinearTuningReport:
             f"Nonlinear tuning ({est.filter_kind.upper()}): {self.iterations} scoring "
             f"iteration(s), {self.n_passes} filter pass(es), "
             f"{'converged' if self.converged else 'NOT converged'}",
-            "  Q =\n" + _indent(self.Q),
-            "  R =\n" + _indent(self.R),
+            "  Q =\n" + indented_matrix(self.Q),
+            "  R =\n" + indented_matrix(self.R),
         ]
         if self.q_scale is not None:
             lines.append(f"  Q = {self.q_scale:.6g} x the original Q")
@@ -157,9 +163,3 @@ class NonlinearTuningReport:
         """Figure of the standardised innovations' autocorrelation before and after."""
         reports = {k: v for k, v in (("before", self.before), ("after", self.after)) if v}
         return plot_autocorrelation(reports, path)
-
-
-def _indent(matrix: FloatArray) -> str:
-    return "\n".join(
-        "    " + line for line in np.array2string(np.asarray(matrix), precision=6).splitlines()
-    )

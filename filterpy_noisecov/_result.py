@@ -22,10 +22,18 @@ __all__ = [
     "Trajectory",
     "fields_dict",
     "freeze_arrays",
+    "indented_matrix",
     "jsonable",
 ]
 
 BoolArray = np.ndarray[Any, np.dtype[np.bool_]]
+
+
+def indented_matrix(matrix: Any) -> str:
+    """A matrix printed at 6 digits, every line indented by four spaces (for summaries)."""
+    return "\n".join(
+        "    " + line for line in np.array2string(np.asarray(matrix), precision=6).splitlines()
+    )
 
 
 def fields_dict(record: Any) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from ._gain import SteadyStateGain, UsableFilter, burn_in_for, usable_filter
 from ._innovations import filtered_innovations
 from ._linalg import FloatArray
 from ._model import LinearModel
-from ._result import NoiseCovEstimate, fields_dict, freeze_arrays
+from ._result import NoiseCovEstimate, fields_dict, freeze_arrays, indented_matrix
 from ._uncertainty import WEAK_K_SIGMA, weak_directions
 from ._warnings import warn
 from .diagnostics import WhitenessReport, plot_autocorrelation, whiteness
@@ -108,8 +108,8 @@ class TuningReport:
         lines = [
             f"Tuning: {self.iterations} estimation pass(es), "
             f"{'converged' if self.converged else 'NOT converged'}",
-            "  Q =\n" + _indent(self.Q),
-            "  R =\n" + _indent(self.R),
+            "  Q =\n" + indented_matrix(self.Q),
+            "  R =\n" + indented_matrix(self.R),
         ]
         if self.q_scale is not None:
             lines.append(f"  Q = {self.q_scale:.6g} x the original Q")
@@ -142,12 +142,6 @@ class TuningReport:
         """Figure of the innovation autocorrelation before and after tuning."""
         reports = {k: v for k, v in (("before", self.before), ("after", self.after)) if v}
         return plot_autocorrelation(reports, path)
-
-
-def _indent(matrix: FloatArray) -> str:
-    return "\n".join(
-        "    " + line for line in np.array2string(np.asarray(matrix), precision=6).splitlines()
-    )
 
 
 def diagnose(
